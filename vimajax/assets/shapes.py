@@ -282,7 +282,7 @@ def _stroke_box(p0, p1, w, X, Y, h):
   return _row(((a[0] + b[0]) / 2, (a[1] + b[1]) / 2, 0.0), half, yaw)
 
 
-def _boxes(o, mode):
+def _boxes(o, mode, strips):
   x, y, z = o.extent
   k = o.kind
   if not o.collides:
@@ -291,7 +291,7 @@ def _boxes(o, mode):
     poly, strokes = footprint(o.name)
     if mode == "parts" and strokes is not None:
       return [_stroke_box(a, b, w, x / 2, y / 2, z) for a, b, w in strokes]
-    return _strips(poly, z)
+    return _strips(poly, z, strips)
   if k == "container":
     return [_row(c, np.asarray(e) / 2) for e, c in _container_parts(o.extent)]
   if k == "square" and mode == "hull":
@@ -306,10 +306,10 @@ def _boxes(o, mode):
         _row((sx * r, sy * r, 0), (t / 2 + abs(sy) * r, t / 2 + abs(sx) * r, z / 2))
         for sx, sy in ((1, 0), (-1, 0), (0, 1), (0, -1))]
   if k in ("bowl", "disk"):
-    return _strips(Point(0, 0).buffer(x / 2, quad_segs=16), z)
+    return _strips(Point(0, 0).buffer(x / 2, quad_segs=16), z, strips)
   if k == "pan":  # body disc (centred at VIMA's origin) + handle, both in the bbox frame
     cx, r = o.origin[0], 0.085 * o.extent[1] / 0.17
-    body = _strips(Point(cx, 0).buffer(r, quad_segs=16), 0.028)
+    body = _strips(Point(cx, 0).buffer(r, quad_segs=16), 0.028, min(strips, MAX_BOXES - 1))
     for row in body:
       row[2] = -z / 2 + 0.014
     hx0, hx1 = cx + 0.075, x / 2
@@ -317,32 +317,38 @@ def _boxes(o, mode):
   return [_row((0, 0, 0), (x / 2, y / 2, z / 2))]  # boxes, pallet, frame hull, stand
 
 
-def collision_boxes(name: str, mode: str = "hull") -> np.ndarray:
-  """float32 [K, 10] rows (pos xyz, quat wxyz, half-size xyz) at scaling 1; K <= MAX_BOXES."""
+def collision_boxes(name: str, mode: str = "hull", strips: int = HULL_STRIPS) -> np.ndarray:
+  """float32 [K, 10] rows (pos xyz, quat wxyz, half-size xyz) at scaling 1; K <= MAX_BOXES.
+
+  `strips` (1..MAX_BOXES) is how many boxes a convex hull is cut into: more is closer, but every
+  box is one more MJX geom.
+  """
   if mode not in MODES:
     raise ValueError(f"unknown collision mode {mode!r}; valid modes: {', '.join(MODES)}")
-  return _box_rows(name, mode).copy()
+  if not 1 <= strips <= MAX_BOXES:
+    raise ValueError(f"strips must be in 1..{MAX_BOXES}, got {strips}")
+  return _box_rows(name, mode, strips).copy()
 
 
 @functools.lru_cache(maxsize=None)
-def _box_rows(name, mode):
-  rows = np.asarray(_boxes(get_object(name), mode), np.float32).reshape(-1, 10)
+def _box_rows(name, mode, strips):
+  rows = np.asarray(_boxes(get_object(name), mode, strips), np.float32).reshape(-1, 10)
   assert len(rows) <= MAX_BOXES, (name, len(rows))
   return rows
 
 
-def box_table(mode: str = "hull") -> np.ndarray:
+def box_table(mode: str = "hull", strips: int = HULL_STRIPS) -> np.ndarray:
   """float32 [len(OBJECTS), MAX_BOXES, 10], padded with zero rows (half-size 0 = unused)."""
   t = np.zeros((len(OBJECTS), MAX_BOXES, 10), np.float32)
   for i, o in enumerate(OBJECTS):
-    rows = collision_boxes(o.name, mode)
+    rows = collision_boxes(o.name, mode, strips)
     t[i, :len(rows)] = rows
   return t
 
 
-def num_boxes(mode: str = "hull") -> np.ndarray:
-  """int32 [len(OBJECTS)] number of used rows of `box_table(mode)` per object (0 = no collision)."""
-  return np.asarray([len(collision_boxes(o.name, mode)) for o in OBJECTS], np.int32)
+def num_boxes(mode: str = "hull", strips: int = HULL_STRIPS) -> np.ndarray:
+  """int32 [len(OBJECTS)] used rows of `box_table(mode, strips)` per object (0 = no collision)."""
+  return np.asarray([len(collision_boxes(o.name, mode, strips)) for o in OBJECTS], np.int32)
 
 
 def silhouette(name: str, px_per_m: float = 1000.0, size: int = 320) -> np.ndarray:

@@ -118,7 +118,7 @@ def _plastic(s, rng):
   return _mix([0.32, 0.62, 0.85], [0.55, 0.8, 0.95], 0.25 * sheen + 0.2 * n)
 
 
-def _dots(s, bg, fg, per=5, radius=0.28):
+def _dots(s, bg, fg, per=5, radius=0.36):
   u, v = _grid(s)
   gu, gv = u * per, v * per
   row = np.floor(gv)
