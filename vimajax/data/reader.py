@@ -1,0 +1,208 @@
+"""Reading a demonstration dataset: random access by episode, an iterator, a grain data source.
+
+  ds = open_dataset("data/vima-small")
+  len(ds); ep = ds[i]                     # dict of numpy arrays, trimmed to the episode's length
+  ds.episode(i, fields=("obj_crop", "action_bins"), trim=False)   # padded, only some fields
+  for ep in ds.iter_episodes(shuffle=True, seed=0, tasks=["rotate"]): ...
+  ds.task_index["rotate"]                 # global indices of that task's episodes
+  GrainSource("data/vima-small")          # grain RandomAccessDataSource (padded, picklable)
+
+Global episode i lives in shard i // shard_size at row i % shard_size; its task is
+tasks[i % n_tasks] (the slot plan of vimajax.gen), which the reader checks against the stored
+task_id. Small fields of a shard are decoded once and cached (LRU of shards); image-sized fields
+are read one episode chunk at a time, all requested arrays concurrently.
+"""
+from __future__ import annotations
+
+import asyncio
+import collections
+import os
+from pathlib import Path
+from typing import Iterable, Iterator, Sequence
+
+import numpy as np
+import zarr
+from zarr.core.sync import sync
+
+from vimajax.data import schema, store
+
+_COUNTS = ("num_steps", "num_assets", "num_pieces")
+_TRIM = {"frame": lambda n: n["num_steps"] + 1, "step": lambda n: n["num_steps"],
+         "asset": lambda n: n["num_assets"], "piece": lambda n: n["num_pieces"]}
+
+
+def _gather(arrays, index):
+  async def run():
+    return await asyncio.gather(*[a._async_array.getitem(index) for a in arrays])
+  return sync(run())
+
+
+class Dataset:
+  """A demonstration dataset directory written by vimajax.gen (see module docstring)."""
+
+  def __init__(self, root: str | Path, cache_shards: int = 8, allow_incomplete: bool = False):
+    self.root = Path(root)
+    self.manifest = store.read_manifest(self.root)
+    if not self.manifest["complete"] and not allow_incomplete:
+      raise store.DatasetError(f"{self.root} is incomplete (generation interrupted?); rerun the same "
+                               "vimajax.gen command to finish it, or pass allow_incomplete=True")
+    ident = self.manifest["identity"]
+    self.cfg = schema.DataConfig(**self.manifest["config"])
+    self.fields = schema.field_specs(self.cfg)
+    self.tasks: list[str] = list(ident["tasks"])
+    self.shard_size: int = ident["shard_size"]
+    self.shards = [s["name"] for s in self.manifest["shards"]]
+    self._len = sum(s["num_episodes"] for s in self.manifest["shards"])
+    self.task_of = np.array([self.tasks[i % len(self.tasks)] for i in range(self._len)], dtype=object)
+    self.task_index = {t: np.flatnonzero(self.task_of == t) for t in self.tasks}
+    self.counts = {t: len(v) for t, v in self.task_index.items()}
+    self._small = [k for k, s in self.fields.items() if _episode_bytes(s) < store._BIG_FIELD_BYTES]
+    self._cache_shards = cache_shards
+    self._reset()
+
+  def _reset(self):
+    self._pid = os.getpid()  # zarr handles are reopened after a fork (grain workers)
+    self._groups: dict[int, zarr.Group] = {}
+    self._cache: collections.OrderedDict[int, dict] = collections.OrderedDict()
+
+  def __len__(self) -> int:
+    return self._len
+
+  def __getitem__(self, i: int) -> dict:
+    return self.episode(i)
+
+  def __repr__(self) -> str:
+    return f"Dataset({str(self.root)!r}, episodes={self._len}, tasks={len(self.tasks)})"
+
+  def _group(self, s: int) -> zarr.Group:
+    if os.getpid() != self._pid:
+      self._reset()
+    if s not in self._groups:
+      self._groups[s] = zarr.open_group(str(self.root / self.shards[s]), mode="r")
+    return self._groups[s]
+
+  def _small_fields(self, s: int) -> dict:
+    if os.getpid() != self._pid:
+      self._reset()
+    if s in self._cache:
+      self._cache.move_to_end(s)
+      return self._cache[s]
+    g = self._group(s)
+    values = _gather([g[k] for k in self._small], slice(None))
+    self._cache[s] = dict(zip(self._small, values))
+    while len(self._cache) > self._cache_shards:
+      self._cache.popitem(last=False)
+    return self._cache[s]
+
+  def episode(self, i: int, fields: Sequence[str] | None = None, trim: bool = True,
+              decode: bool = True) -> dict:
+    """Episode i as a dict of numpy arrays with the schema's per-episode shapes.
+
+    fields: subset to read (default all). trim: cut frame/step/asset/piece axes to the episode's
+    counts. decode: also add 'task' (str) and 'prompt' (str).
+    """
+    i = int(i)
+    if not 0 <= i < self._len:
+      raise IndexError(f"episode {i} out of range [0, {self._len})")
+    fields = list(self.fields) if fields is None else list(fields)
+    unknown = [f for f in fields if f not in self.fields]
+    if unknown:
+      raise KeyError(f"unknown fields {unknown}; valid: {', '.join(self.fields)}")
+    s, r = divmod(i, self.shard_size)
+    small = self._small_fields(s)
+    if int(small["task_id"][r]) != schema.TASK_NAMES.index(self.task_of[i]):
+      raise store.DatasetError(f"episode {i}: stored task_id does not match the slot plan")
+    big = [f for f in fields if f not in small]
+    g = self._group(s)
+    out = {f: small[f][r] for f in fields if f in small}
+    out.update(zip(big, _gather([g[f] for f in big], r)))
+    if trim:
+      counts = {k: int(small[k][r]) for k in _COUNTS}
+      for f in fields:
+        axis = self.fields[f].axis
+        if axis in _TRIM:
+          out[f] = out[f][:_TRIM[axis](counts)]
+    if decode:
+      out["task"] = self.task_of[i]
+      out["prompt"] = decode_prompt(small["prompt_bytes"][r], small["prompt_len"][r])
+    return out
+
+  def iter_episodes(self, shuffle: bool = False, seed: int = 0, tasks: Iterable[str] | None = None,
+                    fields: Sequence[str] | None = None, trim: bool = True) -> Iterator[dict]:
+    """Every episode once (of `tasks` if given), in index order or a seeded permutation."""
+    idx = self.indices(tasks)
+    if shuffle:
+      idx = np.random.default_rng(seed).permutation(idx)
+    for i in idx:
+      yield self.episode(int(i), fields=fields, trim=trim)
+
+  def indices(self, tasks: Iterable[str] | None = None) -> np.ndarray:
+    if tasks is None:
+      return np.arange(self._len)
+    tasks = list(tasks)
+    bad = [t for t in tasks if t not in self.task_index]
+    if bad:
+      raise KeyError(f"tasks {bad} not in this dataset; it holds: {', '.join(self.tasks)}")
+    return np.sort(np.concatenate([self.task_index[t] for t in tasks]))
+
+  def column(self, field: str) -> np.ndarray:
+    """A small field for every episode, e.g. column('num_steps') for length bucketing."""
+    if field not in self._small:
+      raise KeyError(f"column() reads small fields only: {', '.join(self._small)}")
+    return np.concatenate([self._small_fields(s)[field] for s in range(len(self.shards))])
+
+  def verify(self) -> None:
+    """Recompute every shard's content checksum against the manifest (raises on mismatch)."""
+    for s, entry in enumerate(self.manifest["shards"]):
+      g = self._group(s)
+      arrays = dict(zip(self.fields, _gather([g[k] for k in self.fields], slice(None))))
+      if store.content_checksum(arrays) != entry["checksum"]:
+        raise store.DatasetError(f"{entry['name']}: checksum mismatch")
+
+
+def _episode_bytes(spec: schema.FieldSpec) -> int:
+  return int(np.prod(spec.shape, dtype=np.int64)) * np.dtype(spec.dtype).itemsize
+
+
+def open_dataset(root: str | Path, **kw) -> Dataset:
+  return Dataset(root, **kw)
+
+
+def decode_prompt(prompt_bytes: np.ndarray, prompt_len) -> str:
+  return bytes(np.asarray(prompt_bytes[:int(prompt_len)], np.uint8)).decode("utf-8")
+
+
+def prompt_pieces(ep: dict) -> list[str | int]:
+  """The multimodal prompt of an episode: text pieces (str) and asset slots (int), in order."""
+  data = bytes(np.asarray(ep["prompt_bytes"][:int(ep["prompt_len"])], np.uint8))
+  out = []
+  for kind, a, b, slot in zip(ep["piece_kind"][:int(ep["num_pieces"])], ep["piece_start"],
+                              ep["piece_end"], ep["piece_asset"]):
+    out.append(int(slot) if kind == schema.PIECE_IMAGE else data[a:b].decode("utf-8"))
+  return out
+
+
+class GrainSource:
+  """grain RandomAccessDataSource over a dataset: padded episodes (fixed shapes), picklable.
+
+  Only the path and field list travel to grain workers; each process opens its own zarr handles.
+  """
+
+  def __init__(self, root: str | Path, fields: Sequence[str] | None = None, trim: bool = False):
+    self._root, self._fields, self._trim = str(root), fields, trim
+    self._ds = Dataset(root)
+
+  def __len__(self) -> int:
+    return len(self._ds)
+
+  def __getitem__(self, record_key: int) -> dict:
+    return self._ds.episode(int(record_key), fields=self._fields, trim=self._trim, decode=False)
+
+  def __repr__(self) -> str:
+    return f"GrainSource(root={self._root!r}, fields={self._fields!r}, trim={self._trim})"
+
+  def __getstate__(self):
+    return {"root": self._root, "fields": self._fields, "trim": self._trim}
+
+  def __setstate__(self, state):
+    self.__init__(state["root"], state["fields"], state["trim"])

@@ -1,0 +1,287 @@
+"""Generate a demonstration dataset: `python -m vimajax.gen [flags]` (no flags: data/vima-small).
+
+  python -m vimajax.gen --num-envs 512 [--tasks all|a,b] [--episodes-per-task N] [--partition train]
+      [--out DIR] [--seed S] [--backend auto|jax|warp] [--source auto|sim|synthetic] [--no-rgb]
+
+Episodes are a pure function of (task, partition, attempt, seed): each task has its own stream of
+attempts 0, 1, 2, ...; failed attempts are counted and discarded, and the task's first N successful
+attempts are its episodes, whatever the batch size. Dataset slot j holds success j // n_tasks of
+task j % n_tasks, and shard s holds slots [s * shard_size, (s + 1) * shard_size). Rerunning with the
+same arguments after a kill continues from the last committed shard and redoes identical work; other
+arguments against an existing directory are an error. See vimajax/data/store.py for the format.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from vimajax.data import schema, store
+from vimajax.data.synthetic import SyntheticSource
+
+DEFAULT_OUT = "data/vima-small"
+BACKENDS = ("auto", "jax", "warp")
+SOURCES = ("auto", "sim", "synthetic")
+SIM_MODULE = "vimajax.rollout"  # must expose make_source(cfg, num_envs, backend) -> EpisodeSource
+
+
+class GenError(ValueError):
+  """Bad generation arguments."""
+
+
+def valid_task_names() -> tuple[str, ...]:
+  """Task names from the registry (`vimajax.tasks.ALL_TASKS`) when it exists, else spec §0.2."""
+  try:
+    tasks = importlib.import_module("vimajax.tasks")
+    all_tasks = getattr(tasks, "ALL_TASKS")
+  except (ImportError, AttributeError):
+    return schema.TASK_NAMES
+  names = [t if isinstance(t, str) else getattr(t, "name", str(t)) for t in all_tasks]
+  return tuple(names)
+
+
+def resolve_tasks(spec: str, partition: str) -> list[str]:
+  """'all' -> the partition's tasks; 'a,b' -> validated names, in the given order."""
+  if partition not in schema.PARTITION_TASKS:
+    raise GenError(f"unknown partition {partition!r}; valid: {', '.join(schema.PARTITIONS)}")
+  in_partition = schema.PARTITION_TASKS[partition]
+  if spec == "all":
+    return list(in_partition)
+  names = [s.strip() for s in spec.split(",") if s.strip()]
+  valid = valid_task_names()
+  for n in names:
+    if n not in valid:
+      raise GenError(f"unknown task {n!r}; valid task names: {', '.join(valid)} (or 'all')")
+    if n not in in_partition:
+      raise GenError(f"task {n!r} is not in partition {partition!r}; its tasks: {', '.join(in_partition)}")
+  if len(set(names)) != len(names) or not names:
+    raise GenError(f"--tasks must list distinct task names, got {spec!r}")
+  return names
+
+
+def make_source(name: str, cfg: schema.DataConfig, num_envs: int, backend: str) -> schema.EpisodeSource:
+  if backend not in BACKENDS:
+    raise GenError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
+  if name not in SOURCES:
+    raise GenError(f"unknown source {name!r}; valid: {', '.join(SOURCES)}")
+  if name in ("auto", "sim"):
+    try:
+      sim = importlib.import_module(SIM_MODULE)
+      return sim.make_source(cfg, num_envs, backend)
+    except ImportError as e:
+      if name == "sim":
+        raise GenError(f"--source sim needs {SIM_MODULE} (the simulator rollout, not built yet: {e}); "
+                       "use --source synthetic for test data") from None
+  return SyntheticSource(cfg, num_envs, backend)
+
+
+def _versions() -> dict:
+  import zarr
+  out = {"python": platform.python_version(), "numpy": np.__version__, "zarr": zarr.__version__}
+  try:
+    from importlib.metadata import version
+    out["vimajax"] = version("vimajax")
+  except Exception:  # noqa: BLE001 -- an uninstalled checkout has no metadata
+    out["vimajax"] = "unknown"
+  return out
+
+
+class _Plan:
+  """Slot order of the dataset: slot j = (tasks[j % n], success j // n)."""
+
+  def __init__(self, tasks, per_task, shard_size):
+    self.tasks, self.per_task, self.shard_size = tasks, per_task, shard_size
+    self.total = len(tasks) * per_task
+    self.num_shards = math.ceil(self.total / shard_size)
+
+  def slot(self, j):
+    return self.tasks[j % len(self.tasks)], j // len(self.tasks)
+
+  def shard_slots(self, s):
+    return range(s * self.shard_size, min((s + 1) * self.shard_size, self.total))
+
+
+def _allocate(need, tried, succeeded, next_attempt, num_envs, tasks, partition, seed):
+  """Requests for this round: per task, enough consecutive attempts for its need at its success rate."""
+  want = {}
+  for t in tasks:
+    if need[t]:
+      p = (succeeded[t] + 9) / (tried[t] + 10)
+      want[t] = math.ceil(need[t] / p) + 1
+  total = sum(want.values())
+  if total > num_envs:
+    want = {t: max(1, w * num_envs // total) for t, w in want.items()}
+    while sum(want.values()) > num_envs:
+      big = max(want, key=lambda t: (want[t], t))
+      want[big] -= 1
+  return [schema.EpisodeRequest(t, partition, next_attempt[t] + i, seed)
+          for t in tasks if want.get(t) for i in range(want[t])]
+
+
+def generate(out: str | Path = DEFAULT_OUT, *, tasks: str = "all", episodes_per_task: int = 4,
+             partition: str = "train", seed: int = 0, num_envs: int = 16, backend: str = "auto",
+             source: str = "auto", store_rgb: bool = True, shard_size: int = 32,
+             progress: bool = True, log=print) -> dict:
+  """Generate (or resume) a dataset in `out`; returns the summary dict (also in summary.json)."""
+  if episodes_per_task < 1 or num_envs < 1 or shard_size < 1:
+    raise GenError("episodes_per_task, num_envs and shard_size must be >= 1")
+  task_list = resolve_tasks(tasks, partition)
+  cfg = schema.DataConfig(store_rgb=store_rgb)
+  src = make_source(source, cfg, num_envs, backend)
+  if src.synthetic:
+    log(f"vimajax.gen: using the SYNTHETIC test source ({src.name}): episodes are fake, not simulated")
+  identity = {"tasks": task_list, "partition": partition, "episodes_per_task": episodes_per_task,
+              "seed": seed, "source": src.name, "shard_size": shard_size, "config": cfg.to_json()}
+  root = Path(out)
+  plan = _Plan(task_list, episodes_per_task, shard_size)
+  with store.dataset_lock(root):
+    if (root / store.MANIFEST).exists():
+      manifest = store.read_manifest(root)
+      if manifest["identity"] != identity:
+        diff = [f"{k}: existing {manifest['identity'].get(k)!r} vs requested {identity.get(k)!r}"
+                for k in identity if manifest["identity"].get(k) != identity[k]]
+        raise GenError(f"{root} holds a dataset made with other arguments ({'; '.join(diff)}); "
+                       "rerun with the same arguments to resume, or choose another --out")
+      if manifest["complete"] and (root / store.SUMMARY).exists():
+        log(f"vimajax.gen: {root} is already complete ({manifest['num_episodes']} episodes)")
+        return json.loads((root / store.SUMMARY).read_text())
+    else:
+      manifest = store.new_manifest(identity, cfg, _versions())
+    removed = store.clean_debris(root, manifest)
+    if removed:
+      log(f"vimajax.gen: removed uncommitted {', '.join(removed)}")
+    manifest["runs"].append({"num_envs": num_envs, "backend": backend, "started": time.time(),
+                             "resumed_at_shard": len(manifest["shards"])})
+    store.write_json_atomic(root / store.MANIFEST, manifest)
+    return _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, log)
+
+
+def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, log):
+  from tqdm import tqdm
+  tasks = plan.tasks
+  last = manifest["shards"][-1]["state"] if manifest["shards"] else {}
+  gen_k = {t: last.get(t, {}).get("kept", 0) for t in tasks}
+  next_attempt = {t: last.get(t, {}).get("next_attempt", 0) for t in tasks}
+  found = {t: {} for t in tasks}  # k -> packed episode (not yet committed)
+  succ_attempt = {t: {} for t in tasks}
+  tried = {t: 0 for t in tasks}
+  succeeded = {t: 0 for t in tasks}
+  s = len(manifest["shards"])
+  committed = sum(x["num_episodes"] for x in manifest["shards"])
+  t0, new_eps = time.time(), 0
+  bar = tqdm(total=plan.total, initial=committed, unit="ep", disable=not progress,
+             desc="vimajax.gen", dynamic_ncols=True, file=sys.stderr)
+
+  def postfix():
+    parts = [f"{schema.TASK_NAMES.index(t) + 1:02d}:{gen_k[t]}" for t in tasks]
+    return " ".join(parts) + f" fail:{sum(tried.values()) - sum(succeeded.values())}"
+
+  while s < plan.num_shards:
+    slots = plan.shard_slots(s)
+    if all(plan.slot(j)[1] in found[plan.slot(j)[0]] for j in slots):
+      arrays = {}
+      eps = [found[t].pop(k) for t, k in map(plan.slot, slots)]
+      for name in eps[0]:
+        arrays[name] = np.stack([e[name] for e in eps])
+      entry = store.write_shard(root, s, arrays)
+      kept = {t: 0 for t in tasks}
+      for j in range(slots.stop):
+        kept[plan.slot(j)[0]] += 1
+      state = {}
+      for t in tasks:
+        prev = last.get(t, {"kept": 0, "next_attempt": 0})
+        cursor = succ_attempt[t][kept[t] - 1] + 1 if kept[t] > prev["kept"] else prev["next_attempt"]
+        state[t] = {"kept": kept[t], "next_attempt": cursor, "failed": cursor - kept[t]}
+      entry["counts"] = {t: sum(1 for j in slots if plan.slot(j)[0] == t) for t in tasks}
+      entry["state"] = last = state
+      manifest["shards"].append(entry)
+      manifest["counts"] = {t: state[t]["kept"] for t in tasks}
+      manifest["failed"] = {t: state[t]["failed"] for t in tasks}
+      manifest["num_episodes"] = sum(manifest["counts"].values())
+      store.write_json_atomic(root / store.MANIFEST, manifest)
+      s += 1
+      continue
+    need, j = {t: 0 for t in tasks}, slots.start
+    while j < plan.total:  # look ahead whole shards until the batch can be filled
+      t, k = plan.slot(j)
+      need[t] += k >= gen_k[t]
+      j += 1
+      if j % plan.shard_size == 0 and sum(need.values()) >= num_envs:
+        break
+    for t in tasks:  # successes already found beyond the window are not needed again
+      need[t] = max(0, min(need[t], plan.per_task - gen_k[t]))
+    requests = _allocate(need, tried, succeeded, next_attempt, num_envs, tasks, partition, seed)
+    for t in tasks:
+      if tried[t] > 50 * plan.per_task + 1000 and succeeded[t] * 20 < tried[t]:
+        raise GenError(f"task {t}: only {succeeded[t]} successes in {tried[t]} attempts; giving up")
+    raw = src.generate(requests)
+    for b, req in enumerate(requests):
+      t = req.task
+      next_attempt[t] = req.attempt + 1
+      tried[t] += 1
+      ok = bool(raw["success"][b])
+      succeeded[t] += ok
+      if ok and gen_k[t] < plan.per_task:
+        found[t][gen_k[t]] = store.pack_episode(raw, b, req, gen_k[t], cfg)
+        succ_attempt[t][gen_k[t]] = req.attempt
+        gen_k[t] += 1
+        new_eps += 1
+        bar.update(1)
+    bar.set_postfix_str(postfix())
+  bar.close()
+  wall = time.time() - t0
+  manifest["complete"] = True
+  store.write_json_atomic(root / store.MANIFEST, manifest)
+  size = sum(x["bytes"] for x in manifest["shards"])
+  summary = {
+      "out": str(root), "complete": True, "source": src.name, "synthetic": src.synthetic,
+      "partition": partition, "seed": seed, "tasks": tasks, "num_episodes": manifest["num_episodes"],
+      "counts": manifest["counts"], "failed": manifest["failed"],
+      "this_run": {"new_episodes": new_eps, "attempts": sum(tried.values()), "wall_s": round(wall, 3),
+                   "episodes_per_s": round(new_eps / wall, 3) if wall > 0 else None,
+                   "num_envs": num_envs, "backend": src.backend},
+      "num_shards": len(manifest["shards"]), "bytes": size,
+      "bytes_per_episode": size // max(1, manifest["num_episodes"]),
+  }
+  store.write_json_atomic(root / store.SUMMARY, summary)
+  log(f"vimajax.gen: {summary['num_episodes']} episodes ({sum(manifest['failed'].values())} failed "
+      f"attempts discarded) in {root}, {size / 2**20:.1f} MiB; this run {new_eps} new episodes in "
+      f"{wall:.1f} s ({summary['this_run']['episodes_per_s']} ep/s), source={src.name}"
+      + (" (SYNTHETIC)" if src.synthetic else ""))
+  return summary
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(prog="python -m vimajax.gen", description=__doc__.split("\n")[0])
+  p.add_argument("--num-envs", type=int, default=16, help="episodes per source call (batch size)")
+  p.add_argument("--tasks", default="all", help="'all' (the partition's tasks) or comma-separated names")
+  p.add_argument("--episodes-per-task", type=int, default=4)
+  p.add_argument("--partition", default="train", choices=schema.PARTITIONS)
+  p.add_argument("--out", default=DEFAULT_OUT)
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--backend", default="auto", choices=BACKENDS)
+  p.add_argument("--source", default="auto", choices=SOURCES,
+                 help="auto: the simulator when available, else the synthetic test source")
+  p.add_argument("--no-rgb", dest="store_rgb", action="store_false", help="do not store RGB frames")
+  p.add_argument("--shard-size", type=int, default=32, help="episodes per shard (commit unit)")
+  p.add_argument("--no-progress", dest="progress", action="store_false")
+  a = p.parse_args(argv)
+  try:
+    generate(a.out, tasks=a.tasks, episodes_per_task=a.episodes_per_task, partition=a.partition,
+             seed=a.seed, num_envs=a.num_envs, backend=a.backend, source=a.source,
+             store_rgb=a.store_rgb, shard_size=a.shard_size, progress=a.progress)
+  except (GenError, store.DatasetError, schema.SchemaError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
