@@ -332,3 +332,30 @@ def test_texture_api():
     T.texture_image("zebra")
   with pytest.raises(ValueError, match="size"):
     T.texture_image("red", 4)
+
+
+def test_meshes_and_boxes_compile_in_mujoco():
+  mujoco = pytest.importorskip("mujoco")
+  spec = mujoco.MjSpec()
+  body = spec.worldbody.add_body(name="b", pos=[0, 0, 1])
+  body.add_freejoint()
+  body.mass, body.inertia, body.explicitinertial = 0.1, [1, 1, 1], True
+  for i, name in enumerate(NAMES):
+    v, f, uv = S.mesh_arrays(name, 0.35 if E.get_object(name).kind == "kit" else 1.0)
+    spec.add_mesh(name=f"m{i}", uservert=v.ravel().tolist(), userface=f.ravel().tolist(),
+                  usertexcoord=uv.ravel().tolist(), userfacetexcoord=f.ravel().tolist())
+    body.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"m{i}", contype=0, conaffinity=0)
+    for r in S.collision_boxes(name):
+      body.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, pos=r[:3].tolist(), quat=r[3:7].tolist(),
+                    size=r[7:].tolist())
+  m = spec.compile()
+  assert m.nmesh == len(NAMES) and m.ngeom == len(NAMES) + int(S.num_boxes().sum())
+  assert (m.mesh_texcoordnum == m.mesh_vertnum).all()
+
+
+def test_silhouettes():
+  ring, v = S.silhouette("ring", 1000, 160), S.silhouette("letter V", 1000, 160)
+  assert ring[80, 80] == 0 and ring[80, 80 + 40] > 0  # hole at the centre, body at r = 40 mm
+  assert v[80, 80] == 0 and (v > 0).mean() > 0.05
+  cont = S.silhouette("container", 1000, 160)
+  assert cont[80, 80] < cont[80, 80 + 74]  # floor drawn darker than the wall top
