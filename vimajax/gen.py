@@ -175,13 +175,13 @@ def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, lo
   succeeded = {t: 0 for t in tasks}
   s = len(manifest["shards"])
   committed = sum(x["num_episodes"] for x in manifest["shards"])
-  t0, new_eps = time.time(), 0
+  t0, new_eps, failed_run = time.time(), 0, 0
   bar = tqdm(total=plan.total, initial=committed, unit="ep", disable=not progress,
              desc="vimajax.gen", dynamic_ncols=True, file=sys.stderr)
 
   def postfix():
     parts = [f"{schema.TASK_NAMES.index(t) + 1:02d}:{gen_k[t]}" for t in tasks]
-    return " ".join(parts) + f" fail:{sum(tried.values()) - sum(succeeded.values())}"
+    return " ".join(parts) + f" failed:{failed_run}"
 
   while s < plan.num_shards:
     slots = plan.shard_slots(s)
@@ -228,6 +228,7 @@ def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, lo
       tried[t] += 1
       ok = bool(raw["success"][b])
       succeeded[t] += ok
+      failed_run += (not ok) and gen_k[t] < plan.per_task  # surplus attempts are not failures
       if ok and gen_k[t] < plan.per_task:
         found[t][gen_k[t]] = store.pack_episode(raw, b, req, gen_k[t], cfg)
         succ_attempt[t][gen_k[t]] = req.attempt
@@ -244,7 +245,8 @@ def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, lo
       "out": str(root), "complete": True, "source": src.name, "synthetic": src.synthetic,
       "partition": partition, "seed": seed, "tasks": tasks, "num_episodes": manifest["num_episodes"],
       "counts": manifest["counts"], "failed": manifest["failed"],
-      "this_run": {"new_episodes": new_eps, "attempts": sum(tried.values()), "wall_s": round(wall, 3),
+      "this_run": {"new_episodes": new_eps, "attempts": sum(tried.values()), "failed": failed_run,
+                   "wall_s": round(wall, 3),
                    "episodes_per_s": round(new_eps / wall, 3) if wall > 0 else None,
                    "num_envs": num_envs, "backend": src.backend},
       "num_shards": len(manifest["shards"]), "bytes": size,

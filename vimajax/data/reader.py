@@ -114,8 +114,8 @@ class Dataset:
       raise store.DatasetError(f"episode {i}: stored task_id does not match the slot plan")
     big = [f for f in fields if f not in small]
     g = self._group(s)
-    out = {f: small[f][r] for f in fields if f in small}
-    out.update(zip(big, _gather([g[f] for f in big], r)))
+    got = dict(zip(big, _gather([g[f] for f in big], r)))
+    out = {f: small[f][r] if f in small else got[f] for f in fields}
     if trim:
       counts = {k: int(small[k][r]) for k in _COUNTS}
       for f in fields:
