@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -46,21 +47,23 @@ class BertConfig:
     hidden_dropout_prob: float = 0.1
     attention_probs_dropout_prob: float = 0.1
     hidden_act: str = "gelu"
+    dtype: Any = jnp.float32  # computation dtype (not from config.json); params stay float32
 
     def __post_init__(self):
         if self.hidden_act not in _ACTIVATIONS:
             raise ValueError(f"hidden_act {self.hidden_act!r} not supported; valid: {sorted(_ACTIVATIONS)}")
         if self.hidden_size % self.num_attention_heads:
-            raise ValueError(f"hidden_size {self.hidden_size} not divisible by {self.num_attention_heads} heads")
+            raise ValueError(f"hidden_size {self.hidden_size} not divisible by "
+                             f"{self.num_attention_heads} heads")
 
     @classmethod
-    def from_json(cls, path: str | Path) -> "BertConfig":
-        """Reads a Hugging-Face `config.json`; unknown keys are ignored."""
+    def from_json(cls, path: str | Path, **overrides) -> "BertConfig":
+        """Reads a Hugging-Face `config.json` (unknown keys are ignored); `overrides` win."""
         raw = json.loads(Path(path).read_text())
         if raw.get("position_embedding_type", "absolute") != "absolute":
             raise ValueError("only position_embedding_type='absolute' is supported")
         names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in raw.items() if k in names})
+        return cls(**{k: v for k, v in raw.items() if k in names and k != "dtype"}, **overrides)
 
 
 def padding_bias(mask: jax.Array) -> jax.Array:
@@ -77,10 +80,10 @@ class BertSelfAttention(nn.Module):
         cfg = self.config
         h, dh = cfg.num_attention_heads, cfg.hidden_size // cfg.num_attention_heads
         split = lambda t: t.reshape(*t.shape[:-1], h, dh)  # noqa: E731
-        q = split(nn.Dense(cfg.hidden_size, name="query")(x))
-        k = split(nn.Dense(cfg.hidden_size, name="key")(x))
-        v = split(nn.Dense(cfg.hidden_size, name="value")(x))
-        logits = jnp.einsum("bqhd,bkhd->bhqk", q, k).astype(jnp.float32) / np.sqrt(dh) + bias
+        q = split(nn.Dense(cfg.hidden_size, dtype=cfg.dtype, name="query")(x))
+        k = split(nn.Dense(cfg.hidden_size, dtype=cfg.dtype, name="key")(x))
+        v = split(nn.Dense(cfg.hidden_size, dtype=cfg.dtype, name="value")(x))
+        logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32) / np.sqrt(dh) + bias
         weights = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
         weights = nn.Dropout(cfg.attention_probs_dropout_prob)(weights, deterministic=deterministic)
         out = jnp.einsum("bhqk,bkhd->bqhd", weights, v)
@@ -97,12 +100,13 @@ class BertLayer(nn.Module):
         cfg = self.config
         drop = nn.Dropout(cfg.hidden_dropout_prob)
         a = BertSelfAttention(cfg, name="attention_self")(x, bias, deterministic)
-        a = nn.Dense(cfg.hidden_size, name="attention_output_dense")(a)
-        x = nn.LayerNorm(epsilon=cfg.layer_norm_eps, name="attention_output_LayerNorm")(
+        a = nn.Dense(cfg.hidden_size, dtype=cfg.dtype, name="attention_output_dense")(a)
+        x = nn.LayerNorm(epsilon=cfg.layer_norm_eps, dtype=cfg.dtype, name="attention_output_LayerNorm")(
             x + drop(a, deterministic=deterministic))
-        f = _ACTIVATIONS[cfg.hidden_act](nn.Dense(cfg.intermediate_size, name="intermediate_dense")(x))
-        f = nn.Dense(cfg.hidden_size, name="output_dense")(f)
-        return nn.LayerNorm(epsilon=cfg.layer_norm_eps, name="output_LayerNorm")(
+        f = nn.Dense(cfg.intermediate_size, dtype=cfg.dtype, name="intermediate_dense")(x)
+        f = _ACTIVATIONS[cfg.hidden_act](f)
+        f = nn.Dense(cfg.hidden_size, dtype=cfg.dtype, name="output_dense")(f)
+        return nn.LayerNorm(epsilon=cfg.layer_norm_eps, dtype=cfg.dtype, name="output_LayerNorm")(
             x + drop(f, deterministic=deterministic))
 
 
@@ -111,17 +115,18 @@ class BertEmbeddings(nn.Module):
 
     def setup(self):
         cfg = self.config
-        self.word_embeddings = nn.Embed(cfg.vocab_size, cfg.hidden_size)
-        self.position_embeddings = nn.Embed(cfg.max_position_embeddings, cfg.hidden_size)
-        self.token_type_embeddings = nn.Embed(cfg.type_vocab_size, cfg.hidden_size)
-        self.LayerNorm = nn.LayerNorm(epsilon=cfg.layer_norm_eps)
+        self.word_embeddings = nn.Embed(cfg.vocab_size, cfg.hidden_size, dtype=cfg.dtype)
+        self.position_embeddings = nn.Embed(cfg.max_position_embeddings, cfg.hidden_size, dtype=cfg.dtype)
+        self.token_type_embeddings = nn.Embed(cfg.type_vocab_size, cfg.hidden_size, dtype=cfg.dtype)
+        self.LayerNorm = nn.LayerNorm(epsilon=cfg.layer_norm_eps, dtype=cfg.dtype)
         self.dropout = nn.Dropout(cfg.hidden_dropout_prob)
 
     def lookup(self, input_ids: jax.Array) -> jax.Array:
         return self.word_embeddings(input_ids)
 
     def __call__(self, inputs_embeds, token_type_ids, position_ids, deterministic):
-        x = inputs_embeds + self.position_embeddings(position_ids) + self.token_type_embeddings(token_type_ids)
+        x = inputs_embeds + self.position_embeddings(position_ids)
+        x = x + self.token_type_embeddings(token_type_ids)
         return self.dropout(self.LayerNorm(x), deterministic=deterministic)
 
 
@@ -140,7 +145,8 @@ class BertEncoder(nn.Module):
 
     def setup(self):
         self.embeddings = BertEmbeddings(self.config)
-        self.layers = [BertLayer(self.config, name=f"layer_{i}") for i in range(self.config.num_hidden_layers)]
+        n = self.config.num_hidden_layers
+        self.layers = [BertLayer(self.config, name=f"layer_{i}") for i in range(n)]
 
     def embed(self, input_ids: jax.Array) -> jax.Array:
         """input_ids [B, L] int -> word embeddings [B, L, D] (no position / type / LayerNorm)."""
@@ -248,9 +254,12 @@ def read_safetensors(model_dir: str | Path) -> dict[str, np.ndarray]:
         "safetensors checkpoints are supported, pytorch_model.bin is a pickle and is never loaded")
 
 
-def load_bert(model_dir: str | Path) -> tuple[BertEncoder, dict]:
-    """Reads `config.json` + `model.safetensors` from a Hugging-Face BERT folder -> (module, params)."""
+def load_bert(model_dir: str | Path, dtype: Any = jnp.float32) -> tuple[BertEncoder, dict]:
+    """Reads `config.json` + `model.safetensors` from a Hugging-Face BERT folder -> (module, params).
+
+    `dtype` is the computation dtype (e.g. jnp.bfloat16 on GPU); params are float32.
+    """
     model_dir = Path(model_dir)
-    config = BertConfig.from_json(model_dir / "config.json")
+    config = BertConfig.from_json(model_dir / "config.json", dtype=dtype)
     params = convert_bert_state(read_safetensors(model_dir), config)
     return BertEncoder(config), jax.tree.map(jnp.asarray, params)

@@ -22,6 +22,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import optax
 
 from models.bert import load_bert
@@ -147,12 +148,13 @@ LANGUAGE_MODELS: dict[str, LanguageModelSpec] = {
 ALL_LANGUAGE_MODELS = tuple(LANGUAGE_MODELS)
 
 
-def load_language_model(name: str, path: str | Path | None = None):
+def load_language_model(name: str, path: str | Path | None = None, dtype=jnp.float32):
     """-> (module, params, PromptTokenizer). Never downloads.
 
     module: `BertEncoder` or `T5Encoder` with `embed`, `encode` and `width`; params: its Flax params
     (apply as `{"params": params}`). `path` defaults to the installed package for "minilm" and is
-    required for "t5" (a folder with config.json, model.safetensors, tokenizer.json).
+    required for "t5" (a folder with config.json, model.safetensors, tokenizer.json). `dtype` is the
+    computation dtype (params stay float32; softmax and norm statistics run in float32).
     """
     if name not in LANGUAGE_MODELS:
         raise ValueError(f"unknown language model {name!r}; valid: {list(ALL_LANGUAGE_MODELS)}")
@@ -165,7 +167,7 @@ def load_language_model(name: str, path: str | Path | None = None):
     tokenizer_file = path / "tokenizer.json"
     if not tokenizer_file.is_file():
         raise FileNotFoundError(f"{tokenizer_file} not found (a `tokenizers` tokenizer.json is required)")
-    module, params = spec.load(path)
+    module, params = spec.load(path, dtype)
     tok = PromptTokenizer(tokenizer_file, spec.end_token, spec.begin_token, spec.pad_token)
     return module, params, tok
 

@@ -20,6 +20,7 @@ import dataclasses
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -54,6 +55,7 @@ class T5Config:
     dropout_rate: float = 0.1
     layer_norm_epsilon: float = 1e-6
     feed_forward_proj: str = "relu"
+    dtype: Any = jnp.float32  # computation dtype (not from config.json); params stay float32
 
     def __post_init__(self):
         if self.feed_forward_proj not in FEED_FORWARD_PROJ:
@@ -70,10 +72,11 @@ class T5Config:
         return "gelu_new" if self.feed_forward_proj == "gated-gelu" else act
 
     @classmethod
-    def from_json(cls, path: str | Path) -> "T5Config":
+    def from_json(cls, path: str | Path, **overrides) -> "T5Config":
+        """Reads a Hugging-Face `config.json` (unknown keys are ignored); `overrides` win."""
         raw = json.loads(Path(path).read_text())
         names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in raw.items() if k in names})
+        return cls(**{k: v for k, v in raw.items() if k in names and k != "dtype"}, **overrides)
 
 
 def relative_position_buckets(length: int, num_buckets: int, max_distance: int) -> np.ndarray:
@@ -94,12 +97,14 @@ class RMSNorm(nn.Module):
     """T5 LayerNorm: x * rsqrt(mean(x^2) + eps) * scale (no bias, no centring; stats in float32)."""
 
     eps: float
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         scale = self.param("weight", nn.initializers.ones, (x.shape[-1],))
-        var = jnp.mean(jnp.square(x.astype(jnp.float32)), axis=-1, keepdims=True)
-        return scale * (x * jax.lax.rsqrt(var + self.eps)).astype(x.dtype)
+        x = x.astype(jnp.float32)
+        var = jnp.mean(jnp.square(x), axis=-1, keepdims=True)
+        return (scale * (x * jax.lax.rsqrt(var + self.eps))).astype(self.dtype)
 
 
 class T5SelfAttention(nn.Module):
@@ -110,10 +115,11 @@ class T5SelfAttention(nn.Module):
         """x [B, L, D], bias [B|1, H, L, L] (positions + padding) -> [B, L, D]."""
         cfg = self.config
         inner = cfg.num_heads * cfg.d_kv
-        dense = lambda n, name: nn.Dense(n, use_bias=False, name=name)  # noqa: E731
+        dense = lambda n, name: nn.Dense(n, use_bias=False, dtype=cfg.dtype, name=name)  # noqa: E731
         split = lambda t: t.reshape(*t.shape[:-1], cfg.num_heads, cfg.d_kv)  # noqa: E731
         q, k, v = (split(dense(inner, n)(x)) for n in ("q", "k", "v"))
-        logits = jnp.einsum("bqhd,bkhd->bhqk", q, k).astype(jnp.float32) + bias  # no 1/sqrt(d)
+        # No 1/sqrt(d): T5 folds the scale into the weights.
+        logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32) + bias
         weights = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
         weights = nn.Dropout(cfg.dropout_rate)(weights, deterministic=deterministic)
         out = jnp.einsum("bhqk,bkhd->bqhd", weights, v).reshape(*x.shape[:-1], inner)
@@ -128,12 +134,12 @@ class T5FeedForward(nn.Module):
         cfg = self.config
         act = _ACTIVATIONS[cfg.activation]
         if cfg.is_gated:
-            h = act(nn.Dense(cfg.d_ff, use_bias=False, name="wi_0")(x)) * nn.Dense(
-                cfg.d_ff, use_bias=False, name="wi_1")(x)
+            h = act(nn.Dense(cfg.d_ff, use_bias=False, dtype=cfg.dtype, name="wi_0")(x)) * nn.Dense(
+                cfg.d_ff, use_bias=False, dtype=cfg.dtype, name="wi_1")(x)
         else:
-            h = act(nn.Dense(cfg.d_ff, use_bias=False, name="wi")(x))
+            h = act(nn.Dense(cfg.d_ff, use_bias=False, dtype=cfg.dtype, name="wi")(x))
         h = nn.Dropout(cfg.dropout_rate)(h, deterministic=deterministic)
-        return nn.Dense(cfg.d_model, use_bias=False, name="wo")(h)
+        return nn.Dense(cfg.d_model, use_bias=False, dtype=cfg.dtype, name="wo")(h)
 
 
 class T5Block(nn.Module):
@@ -143,11 +149,10 @@ class T5Block(nn.Module):
     def __call__(self, x: jax.Array, bias: jax.Array, deterministic: bool) -> jax.Array:
         cfg = self.config
         drop = nn.Dropout(cfg.dropout_rate)
-        a = T5SelfAttention(cfg, name="SelfAttention")(RMSNorm(cfg.layer_norm_epsilon, name="attn_norm")(x),
-                                                      bias, deterministic)
+        norm = lambda name: RMSNorm(cfg.layer_norm_epsilon, cfg.dtype, name=name)  # noqa: E731
+        a = T5SelfAttention(cfg, name="SelfAttention")(norm("attn_norm")(x), bias, deterministic)
         x = x + drop(a, deterministic=deterministic)
-        f = T5FeedForward(cfg, name="DenseReluDense")(RMSNorm(cfg.layer_norm_epsilon, name="ff_norm")(x),
-                                                     deterministic)
+        f = T5FeedForward(cfg, name="DenseReluDense")(norm("ff_norm")(x), deterministic)
         return x + drop(f, deterministic=deterministic)
 
 
@@ -166,11 +171,11 @@ class T5Encoder(nn.Module):
 
     def setup(self):
         cfg = self.config
-        self.shared = nn.Embed(cfg.vocab_size, cfg.d_model)
+        self.shared = nn.Embed(cfg.vocab_size, cfg.d_model, dtype=cfg.dtype)
         # Block 0's table in the checkpoint; computed once per call and shared by all blocks.
         self.relative_attention_bias = nn.Embed(cfg.relative_attention_num_buckets, cfg.num_heads)
         self.blocks = [T5Block(cfg, name=f"block_{i}") for i in range(cfg.num_layers)]
-        self.final_layer_norm = RMSNorm(cfg.layer_norm_epsilon)
+        self.final_layer_norm = RMSNorm(cfg.layer_norm_epsilon, cfg.dtype)
         self.dropout = nn.Dropout(cfg.dropout_rate)
 
     def embed(self, input_ids: jax.Array) -> jax.Array:
@@ -189,8 +194,9 @@ class T5Encoder(nn.Module):
 
         Dropout needs an rng named "dropout" when deterministic=False.
         """
-        bias = self.position_bias(inputs_embeds.shape[1]).astype(jnp.float32) + padding_bias(mask.astype(bool))
-        x = self.dropout(inputs_embeds, deterministic=deterministic)
+        bias = self.position_bias(inputs_embeds.shape[1]).astype(jnp.float32)
+        bias = bias + padding_bias(mask.astype(bool))
+        x = self.dropout(inputs_embeds.astype(self.config.dtype), deterministic=deterministic)
         for block in self.blocks:
             x = block(x, bias, deterministic)
         return self.dropout(self.final_layer_norm(x), deterministic=deterministic)
@@ -233,12 +239,13 @@ def convert_t5_state(tensors: dict[str, np.ndarray], config: T5Config) -> dict:
     return params
 
 
-def load_t5(model_dir: str | Path) -> tuple[T5Encoder, dict]:
+def load_t5(model_dir: str | Path, dtype: Any = jnp.float32) -> tuple[T5Encoder, dict]:
     """Reads `config.json` + `model.safetensors` from a local Hugging-Face T5 folder -> (module, params).
 
-    Only safetensors is supported: `pytorch_model.bin` is a pickle and is refused.
+    Only safetensors is supported: `pytorch_model.bin` is a pickle and is refused. `dtype` is the
+    computation dtype (e.g. jnp.bfloat16 on GPU); params are float32.
     """
     model_dir = Path(model_dir)
-    config = T5Config.from_json(model_dir / "config.json")
+    config = T5Config.from_json(model_dir / "config.json", dtype=dtype)
     params = convert_t5_state(read_safetensors(model_dir), config)
     return T5Encoder(config), jax.tree.map(jnp.asarray, params)

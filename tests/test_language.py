@@ -129,6 +129,17 @@ def test_dropout_is_seeded_and_off_when_deterministic(minilm, batch):
     np.testing.assert_array_equal(det, np.asarray(run(jax.random.key(1), True)))
 
 
+def test_bf16_compute_is_close(minilm, batch):
+    module, params, _, _, _ = minilm
+    ids, mask = (jnp.asarray(a[:2]) for a in batch)
+    half, _, _ = lang.load_language_model("minilm", dtype=jnp.bfloat16)
+    lo = jax.jit(lambda p: half.apply({"params": p}, ids, mask))(params)
+    hi = jax.jit(lambda p: module.apply({"params": p}, ids, mask))(params)
+    assert lo.dtype == jnp.bfloat16 and hi.dtype == jnp.float32
+    err = float(jnp.abs(lo.astype(jnp.float32) - hi)[mask].max())
+    assert 0 < err < 0.1, err  # unit-scale outputs after the final LayerNorm
+
+
 # ------------------------------------------------------------------------------------------ T5
 
 def _write_tiny_tokenizer(path, vocab_size):
@@ -166,7 +177,8 @@ def test_tiny_t5_matches_torch(tiny_t5):
     lengths = [40, 33, 7]  # 40 > 8 exercises the logarithmic buckets
     mask = np.arange(40)[None] < np.array(lengths)[:, None]
     x = rng.normal(0, 1, (3, 40, 32)).astype(np.float32)
-    ours = np.asarray(module.apply({"params": params}, jnp.asarray(x), jnp.asarray(mask), True, method="encode"))
+    ours = module.apply({"params": params}, jnp.asarray(x), jnp.asarray(mask), True, method="encode")
+    ours = np.asarray(ours)
     ref = _torch_out(model, mask, inputs_embeds=x)
     assert module.width == 32
     assert np.abs(ours - ref)[mask].max() < TOL
