@@ -133,6 +133,19 @@ def test_inspect_writes_stats_and_png(small, capsys):
   assert img.height > 3 * 128 // 2 and img.width > 256
 
 
+def test_no_rgb_storage_keeps_crops(small, tmp_path):
+  out, _ = small
+  bare = tmp_path / "no-rgb"
+  _gen(bare, tasks="rotate", store_rgb=False)
+  ds, full = open_dataset(bare), open_dataset(out)
+  assert "rgb" not in ds.fields and "rgb" not in ds[0] and "obj_crop" in ds[0]
+  i_full = int(full.task_index["rotate"][0])
+  for k in ("obj_crop", "obj_bbox", "asset_rgb", "seg", "action_bins"):
+    np.testing.assert_array_equal(ds[0][k], full[i_full][k], err_msg=k)
+  assert dinspect.main([str(bare), "--episodes", "1", "--png", str(tmp_path / "s.png")]) == 0
+  assert (tmp_path / "s.png").stat().st_size > 1000
+
+
 # ----------------------------------------------------------------------------- determinism / args
 
 

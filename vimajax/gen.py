@@ -13,6 +13,8 @@ arguments against an existing directory are an error. See vimajax/data/store.py 
 from __future__ import annotations
 
 import argparse
+import collections
+import concurrent.futures
 import importlib
 import json
 import math
@@ -163,6 +165,37 @@ def generate(out: str | Path = DEFAULT_OUT, *, tasks: str = "all", episodes_per_
     return _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, log)
 
 
+class _Committer:
+  """Writes shards and the manifest in order on one background thread (overlaps generation)."""
+
+  def __init__(self, root, manifest, max_pending=2):
+    self.root, self.manifest, self.max_pending = root, manifest, max_pending
+    self.pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="commit")
+    self.pending = collections.deque()
+
+  def _commit(self, s, arrays, counts, state):
+    entry = store.write_shard(self.root, s, arrays)
+    entry["counts"], entry["state"] = counts, state
+    m = self.manifest
+    m["shards"].append(entry)
+    m["counts"] = {t: v["kept"] for t, v in state.items()}
+    m["failed"] = {t: v["failed"] for t, v in state.items()}
+    m["num_episodes"] = sum(m["counts"].values())
+    store.write_json_atomic(self.root / store.MANIFEST, m)
+
+  def submit(self, *args):
+    while self.pending and (self.pending[0].done() or len(self.pending) >= self.max_pending):
+      self.pending.popleft().result()  # re-raises a writer error; bounds memory
+    self.pending.append(self.pool.submit(self._commit, *args))
+
+  def close(self):
+    try:
+      while self.pending:
+        self.pending.popleft().result()
+    finally:
+      self.pool.shutdown(wait=True)
+
+
 def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, log):
   from tqdm import tqdm
   tasks = plan.tasks
@@ -179,63 +212,61 @@ def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, lo
   bar = tqdm(total=plan.total, initial=committed, unit="ep", disable=not progress,
              desc="vimajax.gen", dynamic_ncols=True, file=sys.stderr)
 
+  committer = _Committer(root, manifest)
+
   def postfix():
     parts = [f"{schema.TASK_NAMES.index(t) + 1:02d}:{gen_k[t]}" for t in tasks]
     return " ".join(parts) + f" failed:{failed_run}"
 
-  while s < plan.num_shards:
-    slots = plan.shard_slots(s)
-    if all(plan.slot(j)[1] in found[plan.slot(j)[0]] for j in slots):
-      arrays = {}
-      eps = [found[t].pop(k) for t, k in map(plan.slot, slots)]
-      for name in eps[0]:
-        arrays[name] = np.stack([e[name] for e in eps])
-      entry = store.write_shard(root, s, arrays)
-      kept = {t: 0 for t in tasks}
-      for j in range(slots.stop):
-        kept[plan.slot(j)[0]] += 1
-      state = {}
+  try:
+    while s < plan.num_shards:
+      slots = plan.shard_slots(s)
+      if all(plan.slot(j)[1] in found[plan.slot(j)[0]] for j in slots):
+        eps = [found[t].pop(k) for t, k in map(plan.slot, slots)]
+        arrays = {name: np.stack([e[name] for e in eps]) for name in eps[0]}
+        kept = {t: 0 for t in tasks}
+        for j in range(slots.stop):
+          kept[plan.slot(j)[0]] += 1
+        state = {}
+        for t in tasks:
+          prev = last.get(t, {"kept": 0, "next_attempt": 0})
+          cursor = succ_attempt[t][kept[t] - 1] + 1 if kept[t] > prev["kept"] else prev["next_attempt"]
+          state[t] = {"kept": kept[t], "next_attempt": cursor, "failed": cursor - kept[t]}
+        last = state
+        counts = {t: sum(1 for j in slots if plan.slot(j)[0] == t) for t in tasks}
+        committer.submit(s, arrays, counts, state)
+        s += 1
+        continue
+      need, j = {t: 0 for t in tasks}, slots.start
+      while j < plan.total:  # look ahead whole shards until the batch can be filled
+        t, k = plan.slot(j)
+        need[t] += k >= gen_k[t]
+        j += 1
+        if j % plan.shard_size == 0 and sum(need.values()) >= num_envs:
+          break
+      for t in tasks:  # successes already found beyond the window are not needed again
+        need[t] = max(0, min(need[t], plan.per_task - gen_k[t]))
+      requests = _allocate(need, tried, succeeded, next_attempt, num_envs, tasks, partition, seed)
       for t in tasks:
-        prev = last.get(t, {"kept": 0, "next_attempt": 0})
-        cursor = succ_attempt[t][kept[t] - 1] + 1 if kept[t] > prev["kept"] else prev["next_attempt"]
-        state[t] = {"kept": kept[t], "next_attempt": cursor, "failed": cursor - kept[t]}
-      entry["counts"] = {t: sum(1 for j in slots if plan.slot(j)[0] == t) for t in tasks}
-      entry["state"] = last = state
-      manifest["shards"].append(entry)
-      manifest["counts"] = {t: state[t]["kept"] for t in tasks}
-      manifest["failed"] = {t: state[t]["failed"] for t in tasks}
-      manifest["num_episodes"] = sum(manifest["counts"].values())
-      store.write_json_atomic(root / store.MANIFEST, manifest)
-      s += 1
-      continue
-    need, j = {t: 0 for t in tasks}, slots.start
-    while j < plan.total:  # look ahead whole shards until the batch can be filled
-      t, k = plan.slot(j)
-      need[t] += k >= gen_k[t]
-      j += 1
-      if j % plan.shard_size == 0 and sum(need.values()) >= num_envs:
-        break
-    for t in tasks:  # successes already found beyond the window are not needed again
-      need[t] = max(0, min(need[t], plan.per_task - gen_k[t]))
-    requests = _allocate(need, tried, succeeded, next_attempt, num_envs, tasks, partition, seed)
-    for t in tasks:
-      if tried[t] > 50 * plan.per_task + 1000 and succeeded[t] * 20 < tried[t]:
-        raise GenError(f"task {t}: only {succeeded[t]} successes in {tried[t]} attempts; giving up")
-    raw = src.generate(requests)
-    for b, req in enumerate(requests):
-      t = req.task
-      next_attempt[t] = req.attempt + 1
-      tried[t] += 1
-      ok = bool(raw["success"][b])
-      succeeded[t] += ok
-      failed_run += (not ok) and gen_k[t] < plan.per_task  # surplus attempts are not failures
-      if ok and gen_k[t] < plan.per_task:
-        found[t][gen_k[t]] = store.pack_episode(raw, b, req, gen_k[t], cfg)
-        succ_attempt[t][gen_k[t]] = req.attempt
-        gen_k[t] += 1
-        new_eps += 1
-        bar.update(1)
-    bar.set_postfix_str(postfix())
+        if tried[t] > 50 * plan.per_task + 1000 and succeeded[t] * 20 < tried[t]:
+          raise GenError(f"task {t}: only {succeeded[t]} successes in {tried[t]} attempts; giving up")
+      raw = src.generate(requests)
+      for b, req in enumerate(requests):
+        t = req.task
+        next_attempt[t] = req.attempt + 1
+        tried[t] += 1
+        ok = bool(raw["success"][b])
+        succeeded[t] += ok
+        failed_run += (not ok) and gen_k[t] < plan.per_task  # surplus attempts are not failures
+        if ok and gen_k[t] < plan.per_task:
+          found[t][gen_k[t]] = store.pack_episode(raw, b, req, gen_k[t], cfg)
+          succ_attempt[t][gen_k[t]] = req.attempt
+          gen_k[t] += 1
+          new_eps += 1
+          bar.update(1)
+      bar.set_postfix_str(postfix())
+  finally:
+    committer.close()
   bar.close()
   wall = time.time() - t0
   manifest["complete"] = True

@@ -233,7 +233,10 @@ class EpisodeSource:
   `generate(requests)` runs len(requests) <= num_envs episodes and returns a dict with every name in
   SOURCE_FIELDS as a numpy array with leading axis B = len(requests) and the per-episode shape of
   `field_specs(cfg)` (padded; 'rgb' is required even when store_rgb is off, since crops are cut from
-  it), plus 'prompt': a list of B strings. Failed episodes are returned too (success False): the
+  it), plus 'prompt': a list of B strings. A source may also return the object-centric fields
+  (obj_bbox/obj_crop/obj_mask/obj_index and/or the four asset_* ones) computed on the device by the
+  rule of vimajax.data.objects; the writer then takes them as they are, and 'rgb' may be left out
+  when store_rgb is off. Failed episodes are returned too (success False): the
   driver counts and discards them. The output must depend only on the requests.
   """
   name: str = "abstract"

@@ -79,6 +79,9 @@ def pack_episode(raw: dict, b: int, req: schema.EpisodeRequest, success_index: i
                  cfg: schema.DataConfig) -> dict[str, np.ndarray]:
   """Episode `b` of a source batch -> every stored field (derived ones computed here)."""
   specs = schema.field_specs(cfg)
+  missing = [k for k in schema.SOURCE_FIELDS if k in specs and k not in raw]
+  if missing:
+    raise schema.SchemaError(f"episode source output lacks {missing}")
   ep = {k: np.asarray(raw[k][b]) for k in schema.SOURCE_FIELDS if k in specs}
   seed, tid, pid, attempt = req.key_ints()
   ep.update(task_id=tid, partition_id=pid, seed=seed, attempt=attempt, success_index=success_index)
@@ -100,24 +103,30 @@ def pack_episode(raw: dict, b: int, req: schema.EpisodeRequest, success_index: i
   arr[:len(pieces)] = pieces
   ep["piece_kind"], ep["piece_start"], ep["piece_end"], ep["piece_asset"] = arr.T
   ep["num_pieces"], ep["num_assets"] = len(pieces), len(names)
-  # object-centric views of the assets and of every frame
-  asset_views = [objects.object_views(raw["asset_rgb"][b][a], raw["asset_seg"][b][a],
-                                      raw["asset_obj_ids"][b][a], cfg.max_objects, cfg.crop)
-                 for a in range(cfg.max_assets)]
-  for key in ("bbox", "crop", "mask", "index"):
-    ep["asset_" + ("obj_" if key in ("mask", "index") else "") + key] = np.stack(
-        [v[key] for v in asset_views])
+  # object-centric views of the assets and of every frame, unless the source computed them
+  asset_keys = ("asset_bbox", "asset_crop", "asset_obj_mask", "asset_obj_index")
+  if all(k in raw for k in asset_keys):
+    ep.update({k: np.asarray(raw[k][b]) for k in asset_keys})
+  else:
+    views = [objects.object_views(raw["asset_rgb"][b][a], raw["asset_seg"][b][a],
+                                  raw["asset_obj_ids"][b][a], cfg.max_objects, cfg.crop)
+             for a in range(cfg.max_assets)]
+    for key, name in zip(("bbox", "crop", "mask", "index"), asset_keys):
+      ep[name] = np.stack([v[key] for v in views])
   active = np.asarray(raw["obj_active"][b])
-  ids = np.where(active, SEG_FIRST_OBJECT + np.arange(active.shape[0]), -1)
   frames = n_steps + 1
-  view = objects.object_views(raw["rgb"][b][:frames], raw["seg"][b][:frames], ids,
-                              cfg.max_objects, cfg.crop)
-  for key in ("bbox", "crop", "mask", "index"):
-    full = np.zeros((cfg.t_max + 1,) + view[key].shape[1:], view[key].dtype)
-    if key == "index":
-      full[:] = -1
-    full[:frames] = view[key]
-    ep["obj_" + key] = full
+  obs_keys = ("obj_bbox", "obj_crop", "obj_mask", "obj_index")
+  if all(k in raw for k in obs_keys):
+    ep.update({k: np.asarray(raw[k][b]) for k in obs_keys})
+  else:
+    ids = np.where(active, SEG_FIRST_OBJECT + np.arange(active.shape[0]), -1)
+    view = objects.object_views(raw["rgb"][b][:frames], raw["seg"][b][:frames], ids,
+                                cfg.max_objects, cfg.crop)
+    for key, name in zip(("bbox", "crop", "mask", "index"), obs_keys):
+      full = np.full((cfg.t_max + 1,) + view[key].shape[1:], -1 if key == "index" else 0,
+                     view[key].dtype)
+      full[:frames] = view[key]
+      ep[name] = full
   ep["action_bins"] = schema.discretize_actions({k: ep[k] for k in schema.ACTION_KEYS})
   ep["action_bins"][n_steps:] = 0
   ep["n_objects"] = int(active.sum())
