@@ -1,0 +1,75 @@
+"""The 17 VIMA-Bench tasks: registry, core types and partitions.
+
+`TASKS` maps a task name to a `Task` (its module's functions); `ALL_TASKS` lists the 17 names in
+paper order (`Episode.task_id` indexes it). A task module `vimajax/tasks/<name>.py` provides:
+
+  NAME, EE                     its name (an ALL_TASKS entry) and end effector
+  Config, default_config()     a frozen dataclass (pools as tuples of names, pos_eps, ...)
+  sample(key, cfg) -> Episode  pure JAX on one env (vmap for a batch)
+  init_state(episode) -> TaskState
+  evaluate(episode, state, obj_pos [S,3], obj_quat [S,4] wxyz, include_oracle_goals)
+      -> (state, success, failure)
+  oracle(key, episode, state, obj_pos, obj_quat) -> Action
+  prompt(episode) -> str       host side, one numpy episode
+
+Modules are found by name: adding `vimajax/tasks/<name>.py` for a name of ALL_TASKS registers it.
+"""
+from __future__ import annotations
+
+import dataclasses
+import importlib
+from types import ModuleType
+from typing import Callable
+
+from vimajax.tasks.base import (Action, Episode, Goals, PromptSpec, TaskError, TaskState,
+                                TASK_NAMES, clip_action, MAX_GOALS)
+
+ALL_TASKS: tuple[str, ...] = TASK_NAMES
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+  name: str
+  task_id: int
+  module: ModuleType
+  ee: int
+  default_config: Callable
+  sample: Callable
+  init_state: Callable
+  evaluate: Callable
+  oracle: Callable
+  prompt: Callable
+
+
+def _load(name: str):
+  full = f"vimajax.tasks.{name}"
+  try:
+    m = importlib.import_module(full)
+  except ModuleNotFoundError as e:
+    if e.name == full:
+      return None  # not written yet
+    raise
+  if m.NAME != name:
+    raise TaskError(f"module {full} declares NAME={m.NAME!r}")
+  return Task(name=name, task_id=ALL_TASKS.index(name), module=m, ee=m.EE,
+              default_config=m.default_config, sample=m.sample, init_state=m.init_state,
+              evaluate=m.evaluate, oracle=m.oracle, prompt=m.prompt)
+
+
+TASKS: dict[str, Task] = {n: t for n in ALL_TASKS if (t := _load(n)) is not None}
+
+
+def get_task(name: str) -> Task:
+  """The registry entry of `name`; ValueError (TaskError) listing the valid names otherwise."""
+  if name not in ALL_TASKS:
+    raise TaskError(f"unknown task {name!r}; valid tasks: {', '.join(ALL_TASKS)}")
+  if name not in TASKS:
+    raise TaskError(f"task {name!r} is not implemented yet; implemented: {', '.join(TASKS)}")
+  return TASKS[name]
+
+
+from vimajax.tasks.partitions import LEVELS, PARTITIONS, episode_key, task_config  # noqa: E402
+
+__all__ = ["ALL_TASKS", "TASKS", "Task", "get_task", "Episode", "Goals", "PromptSpec",
+           "TaskState", "Action", "clip_action", "TaskError", "MAX_GOALS", "LEVELS", "PARTITIONS",
+           "episode_key", "task_config"]
