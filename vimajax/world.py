@@ -1,0 +1,334 @@
+"""The World API: one compiled MJX program for every combination of objects.
+
+`World.reset(layout)` and `World.step(state, ctrl)` are pure functions on ONE env. Per-env variation
+is data: `env_fields(layout)` computes the per-env model fields (geom size/pos/quat/rbound/aabb/
+friction/rgba/matid, body mass, weld data) inside jit and `model(state)` swaps them into the shared
+`mjx.Model` closed over by the program. `batch_reset` / `batch_step` are the only vmap.
+
+Suction hook: `attach(state, slot)` activates the per-slot weld `hold{slot}` (suction body -> slot
+body) with the current relative pose; `release(state)` deactivates it. Fixed (static) objects and
+unused slots are held at their spawn / park pose by overwriting qpos/qvel after every physics step.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from vimajax import layout as L
+from vimajax import scene
+
+IMPLS = ("jax", "warp")
+
+
+class WorldError(ValueError):
+  """Unsupported world configuration."""
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldConfig:
+  impl: str = "jax"  # "jax" (CPU/CI) or "warp" (NVIDIA GPU)
+  num_slots: int = L.MAX_OBJECTS
+  with_arm: bool = True
+  max_contact_points: int = 64  # MJX-JAX: contacts kept per condim group (most penetrating)
+  max_geom_pairs: int = 48  # MJX-JAX: pairs kept per collider group (nearest by bound sphere)
+  touch_dist: float = 0.0  # a contact with dist < touch_dist counts as touching
+  num_envs: int = 1  # warp only: worlds per batch (render context and contact buffers)
+  naconmax_per_env: int = 96  # warp only
+  njmax_per_env: int = 512  # warp only
+
+
+@struct.dataclass
+class WorldState:
+  """One env. Shapes are per env (a batch adds a leading axis)."""
+  data: mjx.Data
+  layout: L.Layout
+  hold_qpos: jnp.ndarray  # float [S, 7] pose enforced for fixed / inactive slots
+  held: jnp.ndarray  # int32 [] slot welded to the suction cup, -1 if none
+  held_rel: jnp.ndarray  # float [7] slot pose in the suction body frame (pos, quat wxyz)
+  world_id: jnp.ndarray  # int32 [] index in the batch (warp contact lookup)
+
+
+def _quat_yaw(yaw):
+  return jnp.stack([jnp.cos(yaw / 2), 0 * yaw, 0 * yaw, jnp.sin(yaw / 2)], -1)
+
+
+def _quat_mul(a, b):
+  aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+  bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+  return jnp.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                    aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+
+
+def _quat_conj(q):
+  return q * jnp.array([1.0, -1.0, -1.0, -1.0])
+
+
+class World:
+  """The batched heterogeneous VIMA tabletop. Construct once (host work), then jit its methods."""
+
+  def __init__(self, config: WorldConfig = WorldConfig()):
+    if config.impl not in IMPLS:
+      raise WorldError(f"unknown impl {config.impl!r}; valid: {', '.join(IMPLS)}")
+    self.config = config
+    self.m, self.ix = scene.build(config.num_slots, config.with_arm, config.max_contact_points,
+                                  config.max_geom_pairs)
+    if config.impl == "jax":
+      self.mx = mjx.put_model(self.m, impl="jax")
+      self._d0 = mjx.make_data(self.mx)
+    else:
+      self.mx = mjx.put_model(self.m, impl="warp")
+      self._d0 = mjx.make_data(self.m, impl="warp",
+                               naconmax=config.naconmax_per_env * config.num_envs,
+                               njmax=config.njmax_per_env)
+    self._build_tables()
+
+  # ---------------------------------------------------------------------------- static tables
+  def _build_tables(self):
+    m, ix = self.m, self.ix
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    self._geom_pos0, self._geom_quat0 = f32(m.geom_pos), f32(m.geom_quat)
+    self._geom_size0, self._geom_rgba0 = f32(m.geom_size), f32(m.geom_rgba)
+    self._geom_rbound0, self._geom_aabb0 = f32(m.geom_rbound), f32(m.geom_aabb)
+    self._geom_friction0, self._geom_matid0 = f32(m.geom_friction), jnp.asarray(m.geom_matid)
+    self._body_mass0, self._eq_data0 = f32(m.body_mass), f32(m.eq_data)
+    self._park = f32(ix.park_pos)
+    # Rest pose of each mesh geom relative to its body (MuJoCo moved the mesh frame to its
+    # inertial frame at compile time and folded the offset into geom_pos/quat).
+    self._mesh_rest_pos = f32(m.geom_pos[ix.mesh_geom] - ix.park_pos[ix.mesh_geom])
+    self._mesh_rest_quat = f32(m.geom_quat[ix.mesh_geom])
+    # Which geoms take part in contacts that the helpers report: 0 ground, 1 tool, 2 + slot.
+    ent = np.full(m.ngeom, -1, np.int32)
+    ent[ix.plane_geom] = 0
+    if ix.has_arm:
+      ent[ix.ee_geoms] = 1
+    for i in range(ix.num_slots):
+      ent[ix.col_geom[i]] = 2 + i
+    self._geom_entity = jnp.asarray(ent)
+    ext = np.where(ix.type_extent > 0, ix.type_extent, 1.0)
+    self._tables = dict(box=f32(ix.box_table), vbox=f32(ix.vis_box_table), ext=f32(ext), mass=f32(ix.type_mass),
+                        fric=f32(ix.type_friction), collides=jnp.asarray(ix.type_collides),
+                        boxvis=jnp.asarray(ix.type_box_visual), vtype=jnp.asarray(ix.variant_type),
+                        vheight=f32(ix.variant_height), matid=jnp.asarray(ix.texture_matid),
+                        rgba=f32(ix.texture_rgba))
+
+  # ---------------------------------------------------------------------------- per-env fields
+  def env_fields(self, layout: L.Layout, held_rel: jnp.ndarray | None = None) -> dict:
+    """Per-env model fields (dict of field name -> array of the model field's shape)."""
+    ix, t = self.ix, self._tables
+    S, B = ix.num_slots, scene.MAX_BOXES
+    ot = layout.obj_type
+    scale = layout.size / t["ext"][ot]  # [S, 3]
+    bt = t["box"][ot]  # [S, B, 10]
+    bpos, bquat, bhalf = bt[..., :3] * scale[:, None], bt[..., 3:7], bt[..., 7:] * scale[:, None]
+    used = (bt[..., 7:].max(-1) > 0) & layout.active[:, None]
+    ident = jnp.array([1.0, 0, 0, 0])
+    col_on = used & t["collides"][ot][:, None]
+    vt = t["vbox"][ot]  # [S, B, 10]
+    vpos, vquat, vhalf = vt[..., :3] * scale[:, None], vt[..., 3:7], vt[..., 7:] * scale[:, None]
+    vbox_on = (vt[..., 7:].max(-1) > 0) & layout.active[:, None] & t["boxvis"][ot][:, None]
+    # Mesh variant: the one of this type whose height is nearest to size[2].
+    same = (t["vtype"][None, :] == ot[:, None])  # [S, V]
+    err = jnp.where(same, jnp.abs(t["vheight"][None] - layout.size[:, 2:3]), jnp.inf)
+    mesh_on = (jnp.arange(err.shape[1])[None] == jnp.argmin(err, -1)[:, None]) & same
+    mesh_on = mesh_on & layout.active[:, None] & ~t["boxvis"][ot][:, None]
+
+    cg, vg, mg = ix.col_geom, ix.vbox_geom, ix.mesh_geom
+    park = self._park
+    pos, quat, size = self._geom_pos0, self._geom_quat0, self._geom_size0
+    pos = pos.at[cg].set(jnp.where(col_on[..., None], bpos, park[cg]))
+    quat = quat.at[cg].set(jnp.where(col_on[..., None], bquat, ident))
+    half = jnp.maximum(bhalf, 1e-4)
+    size = size.at[cg].set(jnp.where(col_on[..., None], half, 1e-3))
+    pos = pos.at[vg].set(jnp.where(vbox_on[..., None], vpos, park[vg]))
+    quat = quat.at[vg].set(jnp.where(vbox_on[..., None], vquat, ident))
+    size = size.at[vg].set(jnp.where(vbox_on[..., None], jnp.maximum(vhalf, 1e-4), 1e-3))
+    pos = pos.at[mg].set(jnp.where(mesh_on[..., None], self._mesh_rest_pos, park[mg]))
+    if ix.has_arm:  # park the end effector this env does not use
+      tip, blade = ix.suction_tip_geom, ix.spatula_blade_geom
+      use_suction = layout.ee == L.SUCTION
+      pos = pos.at[tip].set(jnp.where(use_suction, self._geom_pos0[tip], park[tip]))
+      pos = pos.at[blade].set(jnp.where(use_suction, park[blade], self._geom_pos0[blade]))
+    rbound = self._geom_rbound0.at[cg].set(jnp.linalg.norm(size[cg], axis=-1))
+    aabb = self._geom_aabb0.at[cg].set(jnp.concatenate([jnp.zeros_like(size[cg]), size[cg]], -1))
+    aabb = aabb.at[vg].set(jnp.concatenate([jnp.zeros_like(size[vg]), size[vg]], -1))
+    fric = self._geom_friction0.at[cg, 0].set(jnp.broadcast_to(t["fric"][ot][:, None], (S, B)))
+    # Appearance: image textures via material (rgba white), colours via rgba; hidden: alpha 0.
+    tex = layout.texture
+    rgba_t = t["rgba"][tex]  # [S, 4]
+    mat_t = t["matid"][tex]  # [S]
+    rgba = self._geom_rgba0
+    rgba = rgba.at[vg].set(jnp.where(vbox_on[..., None], rgba_t[:, None], 0.0))
+    rgba = rgba.at[mg].set(jnp.where(mesh_on[..., None], rgba_t[:, None], 0.0))
+    matid = self._geom_matid0
+    matid = matid.at[vg].set(jnp.where(vbox_on, mat_t[:, None], -1))
+    matid = matid.at[mg].set(jnp.where(mesh_on, mat_t[:, None], -1))
+    mass = self._body_mass0.at[ix.slot_body].set(t["mass"][ot])
+    eq = self._eq_data0
+    if ix.has_arm and held_rel is not None:  # weld: anchor1 0, anchor2 = slot pos in suction frame
+      row = jnp.concatenate([jnp.zeros(3), held_rel[:3], held_rel[3:], jnp.ones(1)])
+      eq = eq.at[ix.weld_eq, :11].set(jnp.broadcast_to(row, (S, 11)))
+    return dict(geom_pos=pos, geom_quat=quat, geom_size=size, geom_rbound=rbound, geom_aabb=aabb,
+                geom_friction=fric, geom_rgba=rgba, geom_matid=matid, body_mass=mass, eq_data=eq)
+
+  def model(self, state_or_layout) -> mjx.Model:
+    """The shared mjx.Model with this env's fields swapped in."""
+    if isinstance(state_or_layout, WorldState):
+      f = self.env_fields(state_or_layout.layout, state_or_layout.held_rel)
+    else:
+      f = self.env_fields(state_or_layout)
+    return self.mx.replace(**f)
+
+  # ---------------------------------------------------------------------------- reset / step
+  def slot_hold_pose(self, layout: L.Layout) -> jnp.ndarray:
+    """float [S, 7]: spawn pose (pos, quat wxyz) of active slots, a park pose for unused ones."""
+    S = self.ix.num_slots
+    park = jnp.stack([10.0 + jnp.arange(S), jnp.full(S, 10.0), jnp.full(S, 1.0)], -1)
+    pos = jnp.where(layout.active[:, None], layout.pos, park)
+    quat = jnp.where(layout.active[:, None], _quat_yaw(layout.yaw), jnp.array([1.0, 0, 0, 0]))
+    return jnp.concatenate([pos, quat], -1)
+
+  def reset_qpos(self, layout: L.Layout, arm_qpos: jnp.ndarray | None = None) -> jnp.ndarray:
+    """float [nq]: objects at their layout poses, arm at home (or `arm_qpos`)."""
+    ix = self.ix
+    qpos = jnp.asarray(self.m.qpos0, jnp.float32).at[ix.slot_qpos].set(self.slot_hold_pose(layout))
+    if ix.has_arm:
+      arm = jnp.asarray(ix.home_qpos if arm_qpos is None else arm_qpos, jnp.float32)
+      qpos = qpos.at[ix.arm_qpos].set(arm)
+    return qpos
+
+  def reset(self, layout: L.Layout, arm_qpos: jnp.ndarray | None = None,
+            world_id: jnp.ndarray | int = 0) -> WorldState:
+    """Writes the layout: objects at their spawn poses at rest, arm at home (or `arm_qpos`)."""
+    ix = self.ix
+    hold = self.slot_hold_pose(layout)
+    qpos = self.reset_qpos(layout, arm_qpos)
+    d = self._d0
+    if ix.has_arm:
+      d = d.replace(ctrl=qpos[ix.arm_qpos])
+    d = d.replace(qpos=qpos, qvel=jnp.zeros_like(d.qvel),
+                  eq_active=jnp.zeros_like(d.eq_active))
+    state = WorldState(data=d, layout=layout, hold_qpos=hold, held=jnp.asarray(-1, jnp.int32),
+                       held_rel=jnp.array([0.0, 0, 0, 1, 0, 0, 0]),
+                       world_id=jnp.asarray(world_id, jnp.int32))
+    return state.replace(data=mjx.forward(self.model(state), d))
+
+  def step(self, state: WorldState, ctrl: jnp.ndarray | None = None, nstep: int = 1) -> WorldState:
+    """Advances `nstep` physics steps of 1/240 s with arm joint targets `ctrl` [6]."""
+    mx = self.model(state)
+    d = state.data if ctrl is None else state.data.replace(ctrl=ctrl)
+    still = (~state.layout.active) | state.layout.fixed  # [S]
+    qa, da = self.ix.slot_qpos, self.ix.slot_dof
+
+    def one(d, _):
+      d = mjx.step(mx, d)
+      qpos = d.qpos.at[qa].set(jnp.where(still[:, None], state.hold_qpos, d.qpos[qa]))
+      qvel = d.qvel.at[da].set(jnp.where(still[:, None], 0.0, d.qvel[da]))
+      return d.replace(qpos=qpos, qvel=qvel), None
+
+    d, _ = jax.lax.scan(one, d, None, length=nstep)
+    return state.replace(data=d)
+
+  # ---------------------------------------------------------------------------- suction hook
+  def attach(self, state: WorldState, slot: jnp.ndarray) -> WorldState:
+    """Welds `slot` to the suction cup at the current relative pose (only an active, movable
+    slot, and only when nothing is held; otherwise returns the state unchanged)."""
+    ix, d = self.ix, state.data
+    if not ix.has_arm:
+      raise WorldError("attach needs the arm (WorldConfig.with_arm=True)")
+    slot = jnp.asarray(slot, jnp.int32)
+    ok = state.layout.active[slot] & ~state.layout.fixed[slot] & (state.held < 0)
+    sb, ob = ix.suction_body, jnp.asarray(ix.slot_body)[slot]
+    rel_p = d.xmat[sb].T @ (d.xpos[ob] - d.xpos[sb])
+    rel_q = _quat_mul(_quat_conj(d.xquat[sb]), d.xquat[ob])
+    eq = d.eq_active.at[jnp.asarray(ix.weld_eq)[slot]].set(True)
+    return state.replace(
+        data=d.replace(eq_active=jnp.where(ok, eq, d.eq_active)),
+        held=jnp.where(ok, slot, state.held),
+        held_rel=jnp.where(ok, jnp.concatenate([rel_p, rel_q]), state.held_rel))
+
+  def release(self, state: WorldState) -> WorldState:
+    d = state.data
+    return state.replace(data=d.replace(eq_active=jnp.zeros_like(d.eq_active)),
+                         held=jnp.asarray(-1, jnp.int32))
+
+  # ---------------------------------------------------------------------------- queries
+  def object_poses(self, state: WorldState) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Slot body poses: pos [S, 3], quat [S, 4] (wxyz) of the object frame (bbox centre)."""
+    b = self.ix.slot_body
+    return state.data.xpos[b], state.data.xquat[b]
+
+  def tool_tip_pose(self, state: WorldState) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """tool_tip site: pos [3], rotation matrix [3, 3] (identity = tool pointing down)."""
+    s = self.ix.tool_tip_site
+    return state.data.site_xpos[s], state.data.site_xmat[s].reshape(3, 3)
+
+  def contacts(self, state: WorldState) -> jnp.ndarray:
+    """bool [S + 2, S + 2] symmetric: entities 0 ground, 1 tool tip (the env's EE), 2 + i slot i."""
+    geom, dist = self._contact_arrays(state)
+    e1, e2 = self._geom_entity[geom[:, 0]], self._geom_entity[geom[:, 1]]
+    on = (dist < self.config.touch_dist) & (e1 >= 0) & (e2 >= 0)
+    n = self.ix.num_slots + 2
+    e1, e2 = jnp.where(on, e1, 0), jnp.where(on, e2, 0)
+    mat = jnp.zeros((n, n), bool).at[e1, e2].max(on).at[e2, e1].max(on)
+    return mat
+
+  def _contact_arrays(self, state):
+    d = state.data
+    if self.config.impl == "jax":
+      c = d._impl.contact
+      return c.geom, c.dist
+    # Warp keeps one contact buffer for all worlds: keep this world's live contacts.
+    imp = d._impl
+    idx = jnp.arange(imp.contact__dist.shape[0])
+    live = (idx < imp.nacon.reshape(-1)[0]) & (imp.contact__worldid == state.world_id)
+    return imp.contact__geom, jnp.where(live, imp.contact__dist, jnp.inf)
+
+  def tip_touches(self, state: WorldState) -> jnp.ndarray:
+    """bool [S + 1]: the tool tip touches slot i ([:S]) / anything at all ([S], ground included)."""
+    c = self.contacts(state)[1]
+    return jnp.concatenate([c[2:], c.any(keepdims=True)])
+
+  def slot_touches_other(self, state: WorldState, slot: jnp.ndarray) -> jnp.ndarray:
+    """bool []: slot touches anything (ground or another slot) other than the tool."""
+    row = self.contacts(state)[2 + jnp.asarray(slot)]
+    return row.at[1].set(False).any()
+
+  def max_object_speed(self, state: WorldState) -> jnp.ndarray:
+    """float []: max linear speed of the active movable slots (the settle test of spec 1.6)."""
+    v = jnp.linalg.norm(state.data.qvel[self.ix.slot_dof[:, :3]], axis=-1)
+    movable = state.layout.active & ~state.layout.fixed
+    return jnp.max(jnp.where(movable, v, 0.0))
+
+  # ---------------------------------------------------------------------------- batching
+  @functools.cached_property
+  def batch_reset(self):
+    """jit(vmap(reset)) over layouts [N, ...]; world ids are 0..N-1."""
+    def f(layouts):
+      n = layouts.obj_type.shape[0]
+      return jax.vmap(lambda l, i: self.reset(l, world_id=i))(layouts, jnp.arange(n))
+    return jax.jit(f)
+
+  @functools.cached_property
+  def batch_step(self):
+    """jit(vmap(step)) with ctrl [N, 6]; `nstep` static."""
+    return jax.jit(jax.vmap(self.step, in_axes=(0, 0, None)), static_argnums=2)
+
+  def host_model(self, layout: L.Layout, out: mujoco.MjModel | None = None) -> mujoco.MjModel:
+    """A MuJoCo C model with ONE env's fields written in (CPU rendering and C cross-checks)."""
+    out = out if out is not None else _copy_model(self.m)
+    f = jax.device_get(jax.jit(self.env_fields)(layout))
+    for k, v in f.items():
+      getattr(out, k)[...] = np.asarray(v).reshape(getattr(out, k).shape)
+    return out
+
+
+def _copy_model(m):
+  import copy
+  return copy.deepcopy(m)
