@@ -36,14 +36,13 @@ def default_config() -> Config:
   return Config()
 
 
-def sample_scene(key, cfg, *, exclude_distractor_by_geometry: bool):
+def sample_scene(rs: base.Stream, cfg, *, exclude_distractor_by_geometry: bool):
   """Container, dragged object and distractor (§7.1 steps 1-4). Returns (scene, goals, distractor)."""
   if cfg.num_distractors_obj not in (0, 1):
     raise base.TaskError(f"num_distractors_obj must be 0 or 1, got {cfg.num_distractors_obj}")
   drag, bas = base.ids(cfg.possible_dragged_obj), base.ids(cfg.possible_base_obj)
   dtex, btex = base.tex_ids(cfg.possible_dragged_obj_texture), base.tex_ids(
       cfg.possible_base_obj_texture)
-  rs = base.Stream(key)
   base_tex, drag_tex = pl.choice(rs, btex), pl.choice(rs, dtex)
   ct = pl.choice(rs, bas)
   csz = base.sample_size(rs, ct)
@@ -79,7 +78,7 @@ def sample_scene(key, cfg, *, exclude_distractor_by_geometry: bool):
 
 
 def sample(key, cfg: Config) -> base.Episode:
-  sc, goals, distractor = sample_scene(key, cfg, exclude_distractor_by_geometry=False)
+  sc, goals, distractor = sample_scene(base.Stream(key), cfg, exclude_distractor_by_geometry=False)
   spec = prompts.build_spec([], [
       ("dragged_obj_1", prompts.OBJECT, prompts.object_image(sc.obj_type[1], sc.size[1],
                                                              sc.texture[1])),
