@@ -308,3 +308,28 @@ def test_discretize_actions_rule():
   rand = {k: rng.uniform(-1.2, 1.2, (500, schema.ACTION_DIMS[k])).astype(np.float32) for k in acts}
   for a in (acts, rand):
     np.testing.assert_array_equal(np.asarray(to_bins(a)), schema.discretize_actions(a))
+
+
+def test_object_view_jax_matches_numpy_bit_for_bit():
+  import jax
+  rgb, seg = _scene()
+  src = SyntheticSource(schema.DataConfig(), 2)
+  raw = src.generate([schema.EpisodeRequest("rearrange", "train", a, 0) for a in range(2)])
+  frames_rgb = np.concatenate([raw["rgb"][:, :2].reshape((-1, 128, 256, 3)), rgb[None]])
+  frames_seg = np.concatenate([raw["seg"][:, :2].reshape((-1, 128, 256)), seg[None]])
+  ids = np.array([3, 4, 5, 6, 7, 8, 9, 10])  # slot ids of the synthetic scenes; 5, 6, 7 in _scene
+  got = jax.jit(lambda r, s: objects.object_views_jax(r, s, ids, 9))(frames_rgb, frames_seg)
+  want = objects.object_views(frames_rgb, frames_seg, ids, 9)
+  for k in want:
+    np.testing.assert_array_equal(np.asarray(got[k]), want[k], err_msg=k)
+  one = jax.jit(lambda r, s: objects.object_view_jax(r, s, np.array([3])))
+  rng = np.random.default_rng(1)
+  for _ in range(12):  # rectangles from 1 px to full image: enlarging and shrinking paths
+    img = rng.integers(0, 256, (128, 256, 3), dtype=np.uint8)
+    sg = np.zeros((128, 256), np.uint8)
+    hh, ww = rng.integers(1, 129), rng.integers(1, 257)
+    y, x = rng.integers(0, 129 - hh), rng.integers(0, 257 - ww)
+    sg[y:y + hh, x:x + ww] = 3
+    a, b = one(img, sg), objects.object_view(img, sg, np.array([3]))
+    for k in b:
+      np.testing.assert_array_equal(np.asarray(a[k]), b[k], err_msg=f"{k} {hh}x{ww}")

@@ -1,7 +1,9 @@
 """Object-centric views: bounding boxes and 32x32 crops cut from a segmentation (policy spec §3.2-3.4).
 
 Shared by the dataset writer (observations and prompt assets) and the policy side. Plain numpy, one
-image at a time (`object_view`), with a loop helper over leading axes (`object_views`).
+image at a time (`object_view`), with a loop helper over leading axes (`object_views`); and a
+jittable JAX twin (`object_view_jax`, `object_views_jax`) with bit-identical outputs, for the
+device-side rollout and evaluation.
 
 For one image (H, W) and an ordered list of object segmentation ids:
 * an object is *visible* when at least 2 pixels carry its id;
@@ -28,59 +30,61 @@ _COEF_BITS = 11  # OpenCV INTER_RESIZE_COEF_BITS for 8-bit linear resizing
 _COEF_SCALE = 1 << _COEF_BITS
 
 
-@functools.lru_cache(maxsize=512)
-def _area_down_weights(n_in: int, n_out: int) -> np.ndarray:
-  """[n_out, n_in] float64: fraction of each source pixel inside each output cell, / cell width."""
-  scale = n_in / n_out
-  w = np.zeros((n_out, n_in), np.float64)
-  for d in range(n_out):
-    lo, hi = d * scale, min((d + 1) * scale, n_in)
-    for s in range(int(np.floor(lo)), int(np.ceil(hi))):
-      overlap = min(hi, s + 1) - max(lo, s)
-      if overlap > 1e-9:
-        w[d, s] = overlap / (hi - lo)
-  return w
+def _div_round_even(xp, a, b):
+  """Integer a / b rounded half to even (OpenCV's cvRound), for non-negative a and b > 0."""
+  q = a // b
+  r = a - q * b
+  return q + ((2 * r > b) | ((2 * r == b) & (q % 2 == 1)))
 
 
-@functools.lru_cache(maxsize=512)
-def _area_up_weights(n_in: int, n_out: int) -> np.ndarray:
-  """[n_out, n_in] int64 fixed-point (x2048) weights of OpenCV's INTER_AREA when enlarging."""
-  scale, inv = n_in / n_out, n_out / n_in
-  w = np.zeros((n_out, n_in), np.int64)
-  for d in range(n_out):
-    s = int(np.floor(d * scale))
-    f = (d + 1) - (s + 1) * inv
-    f = 0.0 if f <= 0 else f - np.floor(f)
-    if s >= n_in - 1:
-      s, f = n_in - 1, 0.0
-    a1 = int(np.rint(f * _COEF_SCALE))
-    w[d, s] += _COEF_SCALE - a1
-    if a1:
-      w[d, s + 1] += a1
-  return w
+def _resize_weights(xp, n, size: int, s):
+  """Integer resize weights [size, len(s)] for positions `s` of an n x n padded square -> size.
+
+  Shrinking (n >= size): the overlap of output cell [d n, (d+1) n) with pixel [s size, (s+1) size),
+  in units of 1 / size pixel; each row sums to n, so a 2-D result divides by n^2 (exact rational
+  area average). Enlarging (n < size): OpenCV's INTER_AREA coefficients in 11-bit fixed point
+  (nearest pixel, blended with the next at cell borders); a 2-D result is shifted right by 22 bits.
+  Works for numpy (`xp=np`) and jax.numpy with a traced `n`.
+  """
+  d = xp.arange(size)[:, None]
+  s = s[None, :]
+  down = xp.clip(xp.minimum((d + 1) * n, (s + 1) * size) - xp.maximum(d * n, s * size), 0, None)
+  sd = (d * n) // size
+  m = (d + 1) * n - (sd + 1) * size  # = f * n, with f the OpenCV blend fraction before clamping
+  a1 = _div_round_even(xp, xp.where(m > 0, m, 0) * _COEF_SCALE, n)
+  last = sd >= n - 1
+  sd, a1 = xp.where(last, n - 1, sd), xp.where(last, 0, a1)
+  up = (_COEF_SCALE - a1) * (s == sd) + a1 * (s == sd + 1)
+  return xp.where(n >= size, down, up)
+
+
+def _finish(xp, total, n, size: int):
+  """Integer 2-D weighted sums -> uint8 pixels (see _resize_weights)."""
+  down = _div_round_even(xp, total, n * n)
+  up = (total + (1 << (2 * _COEF_BITS - 1))) >> (2 * _COEF_BITS)
+  return xp.clip(xp.where(n >= size, down, up), 0, 255).astype(xp.uint8)
 
 
 def resize_area(img: np.ndarray, size: int = CROP_SIZE) -> np.ndarray:
-  """Resize a square HWC uint8 image [n, n, C] to [size, size, C] like cv2.INTER_AREA.
+  """Resize a square HWC uint8 image [n, n, C] to [size, size, C] by OpenCV's INTER_AREA rule.
 
-  Shrinking averages source pixels weighted by their overlap with each output cell (OpenCV's
-  resizeArea, float accumulation, round half to even). Enlarging uses OpenCV's INTER_AREA
-  coefficients (nearest with a linear blend at cell borders) in 11-bit fixed point. Not
-  byte-verified against cv2 (not installed here); the shrinking path is exact up to float rounding.
+  Shrinking is the exact area average (each output pixel = source pixels weighted by their overlap
+  with its cell), rounded half to even; OpenCV accumulates the same sum in float32. Enlarging uses
+  OpenCV's INTER_AREA coefficients (nearest with a linear blend at cell borders) in 11-bit fixed
+  point, as its 8-bit path does. Not byte-compared with cv2 (not installed here).
   """
   n, m = img.shape[:2]
   if n != m:
     raise ValueError(f"resize_area expects a square image, got {img.shape}")
-  if n == size:
-    return img.copy()
-  x = img.astype(np.float64).transpose(2, 0, 1)  # [C, n, n]
-  if n > size:
-    w = _area_down_weights(n, size)
-    out = np.clip(np.rint(w @ x @ w.T), 0, 255)
-  else:
-    w = _area_up_weights(n, size).astype(np.float64)  # integer products stay exact in float64
-    out = np.clip(np.floor((w @ x @ w.T + (1 << (2 * _COEF_BITS - 1))) / (1 << (2 * _COEF_BITS))), 0, 255)
-  return out.astype(np.uint8).transpose(1, 2, 0)
+  w = _weights_np(n, size)
+  x = img.astype(np.float64).transpose(2, 0, 1)  # [C, n, n]; float64 sums of ints < 2^53 are exact
+  total = np.rint(w @ x @ w.T).astype(np.int64).transpose(1, 2, 0)
+  return _finish(np, total, n, size)
+
+
+@functools.lru_cache(maxsize=1024)
+def _weights_np(n: int, size: int) -> np.ndarray:
+  return _resize_weights(np, n, size, np.arange(n)).astype(np.float64)
 
 
 def pad_to_square(crop: np.ndarray) -> np.ndarray:
@@ -167,3 +171,62 @@ def object_views(rgb: np.ndarray, seg: np.ndarray, obj_ids: np.ndarray, num_slot
                          np.full((n,), -1), n, crop_size)]
     return {k: np.zeros(lead + v.shape, v.dtype) for k, v in views[0].items()}
   return {k: np.stack([v[k] for v in views]).reshape(lead + views[0][k].shape) for k in views[0]}
+
+
+def object_view_jax(rgb, seg, obj_ids, num_slots: int | None = None, crop_size: int = CROP_SIZE):
+  """`object_view` in JAX for one image (jittable, static shapes; same outputs bit for bit).
+
+  rgb uint8 [H, W, 3], seg uint8 [H, W], obj_ids int [N] (-1 = none). Returns the dict of
+  `object_view` as jax arrays. Each crop is two integer matmuls with per-object resize weights, so
+  no dynamic slicing is needed; batch with jax.vmap (or `object_views_jax`).
+  """
+  import jax
+  import jax.numpy as jnp
+
+  H, W = seg.shape
+  ids = jnp.asarray(obj_ids, jnp.int32).reshape(-1)
+  n_ids = ids.shape[0]
+  num_slots = n_ids if num_slots is None else num_slots
+  if num_slots < n_ids:
+    raise ValueError(f"num_slots={num_slots} < number of ids {n_ids}")
+  hit = (seg.astype(jnp.int32)[None] == ids[:, None, None]) & (ids >= 0)[:, None, None]
+  visible = hit.sum(axis=(1, 2)) >= 2
+  rows, cols = hit.any(axis=2), hit.any(axis=1)
+  y0, y1 = jnp.argmax(rows, axis=1), H - 1 - jnp.argmax(rows[:, ::-1], axis=1)
+  x0, x1 = jnp.argmax(cols, axis=1), W - 1 - jnp.argmax(cols[:, ::-1], axis=1)
+  h, w = y1 - y0 + 1, x1 - x0 + 1
+  n = jnp.maximum(h, w)
+  pad_y, pad_x = jnp.where(h < w, (n - h) // 2, 0), jnp.where(w < h, (n - w) // 2, 0)
+
+  def axis_weights(start, length, pad, side, size_img):
+    r = jnp.arange(size_img)
+    inside = (r >= start) & (r < start + length)  # rows/cols of the padded square outside are black
+    return _resize_weights(jnp, side, crop_size, r - (start - pad)) * inside
+
+  wy = jax.vmap(axis_weights, (0, 0, 0, 0, None))(y0, h, pad_y, n, H).astype(jnp.int32)  # [N, c, H]
+  wx = jax.vmap(axis_weights, (0, 0, 0, 0, None))(x0, w, pad_x, n, W).astype(jnp.int32)  # [N, c, W]
+  rows_done = jnp.einsum("nch,hwk->ncwk", wy, rgb.astype(jnp.int32))
+  total = jnp.einsum("ncwk,ndw->ncdk", rows_done, wx)
+  crop = _finish(jnp, total, n[:, None, None, None], crop_size)
+  bbox = jnp.stack([(x0 + x1) // 2, (y0 + y1) // 2, y1 - y0, x1 - x0], axis=1).astype(jnp.int16)
+  order = jnp.argsort(~visible, stable=True)  # visible objects first, in id order
+  mask = visible[order]
+  pad = num_slots - n_ids
+  out = {
+      "bbox": jnp.where(mask[:, None], bbox[order], 0),
+      "crop": jnp.where(mask[:, None, None, None], crop[order], 0).astype(jnp.uint8),
+      "mask": mask,
+      "index": jnp.where(mask, order, -1).astype(jnp.int8),
+  }
+  fill = {"bbox": 0, "crop": 0, "mask": False, "index": -1}
+  return {k: jnp.concatenate([v, jnp.full((pad,) + v.shape[1:], fill[k], v.dtype)]) for k, v in out.items()}
+
+
+def object_views_jax(rgb, seg, obj_ids, num_slots: int | None = None, crop_size: int = CROP_SIZE):
+  """`object_view_jax` vmapped over the leading axes of rgb [..., H, W, 3] / seg [..., H, W]."""
+  import jax
+
+  fn = lambda r, s: object_view_jax(r, s, obj_ids, num_slots, crop_size)  # noqa: E731
+  for _ in range(seg.ndim - 2):
+    fn = jax.vmap(fn)
+  return fn(rgb, seg)
