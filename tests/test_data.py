@@ -178,7 +178,10 @@ def test_bad_task_name_lists_valid_names(tmp_path, capsys):
     _gen(tmp_path / "z", tasks="same_texture")  # held out of train (L4)
   with pytest.raises(gen.GenError, match="valid: auto, jax, warp"):
     _gen(tmp_path / "z", backend="cuda")
-  assert not (tmp_path / "x").exists()
+  with pytest.raises(gen.GenError, match="L1, L2, L3, L4"):
+    _gen(tmp_path / "z", partition="L5")
+  assert gen.resolve_tasks("all", "L4") == list(schema.HELD_OUT_TASKS)
+  assert not (tmp_path / "x").exists() and not (tmp_path / "z").exists()
 
 
 def test_other_arguments_against_existing_dir_error(small):

@@ -16,6 +16,7 @@ import argparse
 import collections
 import concurrent.futures
 import importlib
+import importlib.util
 import json
 import math
 import platform
@@ -31,7 +32,8 @@ from vimajax.data.synthetic import SyntheticSource
 DEFAULT_OUT = "data/vima-small"
 BACKENDS = ("auto", "jax", "warp")
 SOURCES = ("auto", "sim", "synthetic")
-SIM_MODULE = "vimajax.rollout"  # must expose make_source(cfg, num_envs, backend) -> EpisodeSource
+# The simulator source: SIM_HOOK[0].SIM_HOOK[1](cfg, num_envs, backend) -> schema.EpisodeSource.
+SIM_HOOK = ("vimajax.rollout", "make_episode_source")
 
 
 class GenError(ValueError):
@@ -49,10 +51,18 @@ def valid_task_names() -> tuple[str, ...]:
   return tuple(names)
 
 
+def canonical_partition(name: str) -> str:
+  """Spec partition name (vima-bench §5.2); the level names L1..L4 are accepted as aliases."""
+  name = schema.PARTITION_ALIASES.get(name, name)
+  if name not in schema.PARTITION_TASKS:
+    valid = list(schema.PARTITIONS) + list(schema.PARTITION_ALIASES)
+    raise GenError(f"unknown partition {name!r}; valid: {', '.join(valid)}")
+  return name
+
+
 def resolve_tasks(spec: str, partition: str) -> list[str]:
   """'all' -> the partition's tasks; 'a,b' -> validated names, in the given order."""
-  if partition not in schema.PARTITION_TASKS:
-    raise GenError(f"unknown partition {partition!r}; valid: {', '.join(schema.PARTITIONS)}")
+  partition = canonical_partition(partition)
   in_partition = schema.PARTITION_TASKS[partition]
   if spec == "all":
     return list(in_partition)
@@ -75,13 +85,29 @@ def make_source(name: str, cfg: schema.DataConfig, num_envs: int, backend: str) 
     raise GenError(f"unknown source {name!r}; valid: {', '.join(SOURCES)}")
   if name in ("auto", "sim"):
     try:
-      sim = importlib.import_module(SIM_MODULE)
-      return sim.make_source(cfg, num_envs, backend)
-    except ImportError as e:
+      factory, why = _sim_factory()
+    except Exception as e:  # noqa: BLE001 -- 'auto' reports a broken simulator and falls back
       if name == "sim":
-        raise GenError(f"--source sim needs {SIM_MODULE} (the simulator rollout, not built yet: {e}); "
-                       "use --source synthetic for test data") from None
+        raise
+      factory, why = None, f"importing it failed: {type(e).__name__}: {e}"
+    if factory is not None:
+      return factory(cfg, num_envs, backend)
+    if name == "sim":
+      raise GenError(f"--source sim is unavailable: {why}; use --source synthetic for test data")
+    print(f"vimajax.gen: simulator source unavailable ({why})", file=sys.stderr)
   return SyntheticSource(cfg, num_envs, backend)
+
+
+def _sim_factory():
+  """(factory, None) for the simulator source named by SIM_HOOK, or (None, reason)."""
+  module, attr = SIM_HOOK
+  if importlib.util.find_spec(module) is None:
+    return None, f"no module {module}"
+  mod = importlib.import_module(module)
+  factory = getattr(mod, attr, None)
+  if factory is None:
+    return None, f"{module} has no {attr}(cfg, num_envs, backend) yet"
+  return factory, None
 
 
 def _versions() -> dict:
@@ -134,6 +160,7 @@ def generate(out: str | Path = DEFAULT_OUT, *, tasks: str = "all", episodes_per_
   """Generate (or resume) a dataset in `out`; returns the summary dict (also in summary.json)."""
   if episodes_per_task < 1 or num_envs < 1 or shard_size < 1:
     raise GenError("episodes_per_task, num_envs and shard_size must be >= 1")
+  partition = canonical_partition(partition)
   task_list = resolve_tasks(tasks, partition)
   cfg = schema.DataConfig(store_rgb=store_rgb)
   src = make_source(source, cfg, num_envs, backend)
@@ -296,7 +323,8 @@ def main(argv=None) -> int:
   p.add_argument("--num-envs", type=int, default=16, help="episodes per source call (batch size)")
   p.add_argument("--tasks", default="all", help="'all' (the partition's tasks) or comma-separated names")
   p.add_argument("--episodes-per-task", type=int, default=4)
-  p.add_argument("--partition", default="train", choices=schema.PARTITIONS)
+  p.add_argument("--partition", default="train",
+                 help=f"one of {', '.join(schema.PARTITIONS)} (or L1..L4)")
   p.add_argument("--out", default=DEFAULT_OUT)
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--backend", default="auto", choices=BACKENDS)

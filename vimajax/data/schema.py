@@ -38,6 +38,8 @@ PARTITION_TASKS = {
     "novel_task_generalization": tuple(t for t in TASK_NAMES if t in HELD_OUT_TASKS),
 }
 PARTITIONS = tuple(PARTITION_TASKS)
+PARTITION_ALIASES = {"L1": "placement_generalization", "L2": "combinatorial_generalization",
+                     "L3": "novel_object_generalization", "L4": "novel_task_generalization"}
 # Spec vima-bench §6.8 / §10: oracle_max_steps per task.
 ORACLE_MAX_STEPS = dict(zip(TASK_NAMES, (3, 3, 3, 5, 8, 3, 3, 3, 5, 2, 4, 8, 14, 4, 4, 4, 4)))
 
