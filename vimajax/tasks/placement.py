@@ -156,6 +156,15 @@ def sample_free(rs: base.Stream, scene: Scene, diag, candidate_ok: Optional[Call
   return xy[first], yaw, jnp.any(valid)
 
 
+def spawn_diag(obj_type, sampled, scaling=1.0) -> jnp.ndarray:
+  """The erosion diagonal D: the sampled footprint's diagonal (§1.7), or the geometry's when that is
+  larger (only the pan, whose mesh exceeds its size range), so spawned objects never interpenetrate."""
+  sc = jnp.broadcast_to(jnp.asarray(scaling, jnp.float32), (3,))
+  ssize = jnp.asarray(sampled, jnp.float32) * sc
+  geo = base.geometry_size(obj_type, sampled, sc)
+  return jnp.maximum(jnp.linalg.norm(ssize[:2]), jnp.linalg.norm(geo[:2]))
+
+
 def put(scene: Scene, slot: int, obj_type, sampled, texture, fixed, xy, yaw, *, scaling=1.0,
         active=True, z=None) -> Scene:
   """Set slot `slot` (static int) to an object at an explicit pose (z defaults to resting)."""
@@ -176,7 +185,7 @@ def place(rs: base.Stream, scene: Scene, slot: int, obj_type, sampled, texture, 
   """Put an object at a random free pose; `ok` turns False when no pose passes (if active)."""
   ssize = jnp.asarray(sampled, jnp.float32) * jnp.broadcast_to(
       jnp.asarray(scaling, jnp.float32), (3,))
-  xy, yaw, ok = sample_free(rs, scene, jnp.linalg.norm(ssize[:2]), candidate_ok)
+  xy, yaw, ok = sample_free(rs, scene, spawn_diag(obj_type, sampled, scaling), candidate_ok)
   scene = put(scene, slot, obj_type, sampled, texture, fixed, xy, yaw, scaling=scaling,
               active=active)
   return scene.replace(ok=scene.ok & (ok | ~jnp.asarray(active)))
@@ -184,7 +193,8 @@ def place(rs: base.Stream, scene: Scene, slot: int, obj_type, sampled, texture, 
 
 def move(rs: base.Stream, scene: Scene, slot: int, candidate_ok: Optional[Callable] = None) -> Scene:
   """Move an existing object to a random free pose; the occupancy still shows it where it is."""
-  xy, yaw, ok = sample_free(rs, scene, jnp.linalg.norm(scene.sample_size[slot, :2]),
+  xy, yaw, ok = sample_free(rs, scene, jnp.maximum(jnp.linalg.norm(scene.sample_size[slot, :2]),
+                                                   jnp.linalg.norm(scene.size[slot, :2])),
                             candidate_ok)
   pos = scene.pos[slot].at[:2].set(xy)
   active = scene.active[slot]
