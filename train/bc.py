@@ -34,6 +34,27 @@ def resolve_config_arg(argv: list[str]) -> list[str]:
   return out
 
 
+def check_overrides(argv: list[str]) -> None:
+  """Exits with a message naming the valid fields if a --config.<field> override is unknown."""
+  import importlib.util
+  from train.configs import base
+  path = next((a.split("=", 1)[1] if "=" in a else argv[i + 1] for i, a in enumerate(argv)
+               if a == "--config" or a.startswith("--config=")), None)
+  fields = [a[len("--config."):].split("=", 1)[0] for a in argv if a.startswith("--config.")]
+  if path is None or not fields:
+    return
+  file, _, arg = path.partition(":")
+  spec = importlib.util.spec_from_file_location("_bc_config", file)
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  cfg = mod.get_config(arg) if arg else mod.get_config()
+  for f in fields:
+    try:
+      base.check_field(cfg, f)
+    except ValueError as e:
+      raise SystemExit(f"error: {e}") from None
+
+
 def _path(value: str) -> str:
   name, sep, arg = value.partition(":")
   if name.endswith(".py"):
@@ -45,11 +66,13 @@ def _path(value: str) -> str:
 
 def main(argv=None) -> int:
   argv = resolve_config_arg(list(sys.argv if argv is None else argv))
+  check_overrides(argv)
   from absl import app, flags
   from ml_collections import config_flags
 
   flags.DEFINE_string("workdir", None, "run directory (default runs/<config.name>)")
-  config_flags.DEFINE_config_file("config", None, "train/configs file", lock_config=True)
+  config_flags.DEFINE_config_file("config", None, "train/configs file", lock_config=True,
+                                  sys_argv=argv)  # overrides are read from argv
 
   def run(_):
     from train import train_lib

@@ -57,12 +57,16 @@ def make_optimizer(params: dict, config) -> tuple[optax.GradientTransformation, 
         config.lm.train_final_norm))
   else:
     transforms[language.FROZEN] = optax.set_to_zero()
-  frozen = jax.tree.map(lambda lab: lab == language.FROZEN, labels)
-  tx = optax.chain(
-      optax.masked(optax.set_to_zero(), frozen),
-      optax.clip_by_global_norm(config.grad_clip) if config.grad_clip > 0 else optax.identity(),
-      optax.multi_transform(transforms, labels))
+  tx = optax.chain(grad_preprocess(labels, config.grad_clip),
+                   optax.multi_transform(transforms, labels))
   return tx, schedule
+
+
+def grad_preprocess(labels: dict, clip: float) -> optax.GradientTransformation:
+  """Zeroes frozen gradients, then clips the global norm (of the trainable ones) to `clip`."""
+  frozen = jax.tree.map(lambda lab: lab == language.FROZEN, labels)
+  return optax.chain(optax.masked(optax.set_to_zero(), frozen),
+                     optax.clip_by_global_norm(clip) if clip > 0 else optax.identity())
 
 
 def trainable_count(params: dict, config) -> tuple[int, int]:

@@ -97,17 +97,25 @@ def make_config(model: str = "vima", size: str = "2M", quick: bool = False) -> m
   return c
 
 
+def check_field(config: ml_collections.ConfigDict, path: str) -> None:
+  """Raises ValueError naming the valid fields if dotted `path` is not a field of `config`."""
+  node, parts = config, path.split(".")
+  for i, p in enumerate(parts):
+    if not isinstance(node, ml_collections.ConfigDict) or p not in node:
+      where = ".".join(parts[:i]) or "config"
+      valid = sorted(node.keys()) if isinstance(node, ml_collections.ConfigDict) else []
+      raise ValueError(f"unknown config field {path!r} (no {p!r} in {where}); valid: {valid}")
+    node = node[p]
+
+
 def override(config: ml_collections.ConfigDict, values: dict) -> ml_collections.ConfigDict:
   """Returns a copy with dotted-path overrides {"lr": 1e-3, "model.dropout": 0.0}; an unknown
   field raises ValueError naming the valid fields at that level."""
   out = ml_collections.ConfigDict(config.to_dict())
   for path, value in values.items():
+    check_field(out, path)
     node, parts = out, path.split(".")
     for i, p in enumerate(parts):
-      if not isinstance(node, ml_collections.ConfigDict) or p not in node:
-        where = ".".join(parts[:i]) or "config"
-        valid = sorted(node.keys()) if isinstance(node, ml_collections.ConfigDict) else []
-        raise ValueError(f"unknown config field {path!r} (no {p!r} in {where}); valid: {valid}")
       if i == len(parts) - 1:
         old = node[p]
         node[p] = type(old)(value) if isinstance(old, (int, float, str)) and not isinstance(
