@@ -114,6 +114,12 @@ def test_reader_iteration_index_and_grain(small):
     ds[len(ds)]
   np.testing.assert_array_equal(ds.column("num_steps"),
                                 [int(ds.episode(i, fields=["num_steps"])["num_steps"]) for i in range(len(ds))])
+  idx = np.array([5, 0, len(ds) - 1, 9])
+  batch = ds.read_batch(idx, fields=["obj_crop", "action_bins", "num_steps"])
+  for j, i in enumerate(idx):
+    ep = ds.episode(int(i), trim=False)
+    for k, v in batch.items():
+      np.testing.assert_array_equal(v[j], ep[k], err_msg=k)
   gs = pickle.loads(pickle.dumps(reader.GrainSource(out, fields=["obj_crop", "num_steps"])))
   import grain
   mds = grain.MapDataset.source(gs)

@@ -127,6 +127,44 @@ class Dataset:
       out["prompt"] = decode_prompt(small["prompt_bytes"][r], small["prompt_len"][r])
     return out
 
+  def read_batch(self, indices: Sequence[int], fields: Sequence[str] | None = None) -> dict:
+    """Padded episodes stacked into a batch: {field: [len(indices), ...]} (no trimming).
+
+    Every (episode, field) chunk of the batch is requested concurrently and small fields come from
+    the per-shard cache, so a batch costs less than len(indices) episode() calls.
+    """
+    idx = np.asarray(indices, np.int64).reshape(-1)
+    if idx.size and (idx.min() < 0 or idx.max() >= self._len):
+      raise IndexError(f"indices outside [0, {self._len})")
+    fields = list(self.fields) if fields is None else list(fields)
+    unknown = [f for f in fields if f not in self.fields]
+    if unknown:
+      raise KeyError(f"unknown fields {unknown}; valid: {', '.join(self.fields)}")
+    shard, row = np.divmod(idx, self.shard_size)
+    out = {f: np.empty((idx.size,) + self.fields[f].shape, self.fields[f].dtype) for f in fields}
+    jobs, where = [], []
+    for s in np.unique(shard):
+      pos = np.flatnonzero(shard == s)
+      rows = row[pos]
+      small = self._small_fields(int(s))
+      if (small["task_id"][rows] != [schema.TASK_NAMES.index(t) for t in self.task_of[idx[pos]]]).any():
+        raise store.DatasetError(f"shard {s}: stored task_id does not match the slot plan")
+      g = self._group(int(s))
+      for f in fields:
+        if f in small:
+          out[f][pos] = small[f][rows]
+        else:
+          arr = g[f]._async_array
+          for p, r in zip(pos, rows):  # one chunk per row; integer-array selections are slow in zarr
+            jobs.append(arr.getitem(int(r)))
+            where.append((f, p))
+
+    async def run():
+      return await asyncio.gather(*jobs)
+    for (f, pos), value in zip(where, sync(run()) if jobs else []):
+      out[f][pos] = value
+    return out
+
   def iter_episodes(self, shuffle: bool = False, seed: int = 0, tasks: Iterable[str] | None = None,
                     fields: Sequence[str] | None = None, trim: bool = True) -> Iterator[dict]:
     """Every episode once (of `tasks` if given), in index order or a seeded permutation."""

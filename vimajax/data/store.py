@@ -95,6 +95,8 @@ def pack_episode(raw: dict, b: int, req: schema.EpisodeRequest, success_index: i
   ep["prompt_bytes"] = np.frombuffer(data.ljust(cfg.max_prompt_bytes, b"\0"), np.uint8)
   ep["prompt_len"] = len(data)
   names_idx = [int(i) for i in ep["asset_name"] if i >= 0]
+  if (ep["asset_name"][len(names_idx):] != -1).any() or len(set(names_idx)) != len(names_idx):
+    raise schema.SchemaError(f"asset_name must list distinct placeholders first, then -1: {ep['asset_name']}")
   names = [schema.PLACEHOLDER_NAMES[i] for i in names_idx]
   pieces = split_prompt(raw["prompt"][b], names)
   if len(pieces) > cfg.max_pieces:
@@ -108,11 +110,16 @@ def pack_episode(raw: dict, b: int, req: schema.EpisodeRequest, success_index: i
   if all(k in raw for k in asset_keys):
     ep.update({k: np.asarray(raw[k][b]) for k in asset_keys})
   else:
+    n_used = len(names)
     views = [objects.object_views(raw["asset_rgb"][b][a], raw["asset_seg"][b][a],
                                   raw["asset_obj_ids"][b][a], cfg.max_objects, cfg.crop)
-             for a in range(cfg.max_assets)]
+             for a in range(n_used)]  # padding slots stay empty
     for key, name in zip(("bbox", "crop", "mask", "index"), asset_keys):
-      ep[name] = np.stack([v[key] for v in views])
+      spec = specs[name]
+      full = np.full(spec.shape, -1 if key == "index" else 0, spec.dtype)
+      if views:
+        full[:n_used] = np.stack([v[key] for v in views])
+      ep[name] = full
   active = np.asarray(raw["obj_active"][b])
   frames = n_steps + 1
   obs_keys = ("obj_bbox", "obj_crop", "obj_mask", "obj_index")
