@@ -342,3 +342,15 @@ def test_object_view_jax_matches_numpy_bit_for_bit():
     a, b = one(img, sg), objects.object_view(img, sg, np.array([3]))
     for k in b:
       np.testing.assert_array_equal(np.asarray(a[k]), b[k], err_msg=f"{k} {hh}x{ww}")
+
+
+def test_vocabularies_agree_with_the_task_registry():
+  tasks = pytest.importorskip("vimajax.tasks")
+  prompts = pytest.importorskip("vimajax.tasks.prompts")
+  assert tuple(tasks.ALL_TASKS) == schema.TASK_NAMES
+  assert tuple(prompts.PLACEHOLDER_NAMES) == schema.PLACEHOLDER_NAMES
+  assert (prompts.NONE, prompts.OBJECT, prompts.SCENE) == (
+      schema.ASSET_NONE, schema.ASSET_OBJECT, schema.ASSET_SCENE)
+  assert tuple(tasks.LEVELS) == tuple(schema.PARTITION_LEVELS[p] for p in schema.PARTITIONS)
+  for p in schema.PARTITIONS:  # same task sets per partition
+    assert set(tasks.PARTITIONS[schema.PARTITION_LEVELS[p]]) == set(schema.PARTITION_TASKS[p]), p

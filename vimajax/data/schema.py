@@ -40,6 +40,8 @@ PARTITION_TASKS = {
 PARTITIONS = tuple(PARTITION_TASKS)
 PARTITION_ALIASES = {"L1": "placement_generalization", "L2": "combinatorial_generalization",
                      "L3": "novel_object_generalization", "L4": "novel_task_generalization"}
+# partition_id = index in PARTITIONS = index of the level in vimajax.tasks.LEVELS (same order)
+PARTITION_LEVELS = {"train": "train", **{v: k for k, v in PARTITION_ALIASES.items()}}
 # Spec vima-bench §6.8 / §10: oracle_max_steps per task.
 ORACLE_MAX_STEPS = dict(zip(TASK_NAMES, (3, 3, 3, 5, 8, 3, 3, 3, 5, 2, 4, 8, 14, 4, 4, 4, 4)))
 
@@ -56,7 +58,7 @@ PLACEHOLDER_NAMES = (
     + tuple(f"start_scene_{i}" for i in range(1, 4)) + tuple(f"end_scene_{i}" for i in range(1, 4))
 )
 assert len(PLACEHOLDER_NAMES) == 42
-ASSET_OBJECT, ASSET_SCENE = 0, 1
+ASSET_NONE, ASSET_OBJECT, ASSET_SCENE = 0, 1, 2  # = vimajax.tasks.prompts NONE, OBJECT, SCENE
 PIECE_PAD, PIECE_TEXT, PIECE_IMAGE = -1, 0, 1
 VIEWS = ("front", "top")
 
@@ -122,7 +124,7 @@ def field_specs(cfg: DataConfig = DataConfig()) -> dict[str, FieldSpec]:
       # prompt assets (one slot per distinct placeholder, in order of first use)
       "num_assets": f((), "int8", "static", "asset slots used"),
       "asset_name": f((P,), "int8", "asset", "index into PLACEHOLDER_NAMES, -1 pad"),
-      "asset_type": f((P,), "int8", "asset", "ASSET_OBJECT / ASSET_SCENE, -1 pad"),
+      "asset_type": f((P,), "int8", "asset", "ASSET_OBJECT / ASSET_SCENE, ASSET_NONE pad"),
       "asset_rgb": f((P, V, H, W, 3), "uint8", "asset", "asset image per view"),
       "asset_seg": f((P, V, H, W), "uint8", "asset", "asset segmentation per view"),
       "asset_obj_ids": f((P, S), "int16", "asset", "segmentation ids of the asset's objects, -1 pad"),
@@ -227,6 +229,11 @@ class EpisodeRequest:
   def key_ints(self) -> tuple[int, int, int, int]:
     """(seed, task_id, partition_id, attempt): what a source derives its randomness from."""
     return (self.seed, task_id(self.task), PARTITIONS.index(self.partition), self.attempt)
+
+  @property
+  def level(self) -> str:
+    """The vimajax.tasks level name of the partition ('train', 'L1'..'L4'), for episode_key."""
+    return PARTITION_LEVELS[self.partition]
 
 
 class EpisodeSource:

@@ -120,7 +120,7 @@ class SyntheticSource(schema.EpisodeSource):
     ep["seg"][:steps + 1] = np.stack([f[1] for f in frames])
 
     names = list(dict.fromkeys(_PLACEHOLDERS[req.task]))
-    ep["asset_name"][:], ep["asset_type"][:], ep["asset_obj_ids"][:] = -1, -1, -1
+    ep["asset_name"][:], ep["asset_type"][:], ep["asset_obj_ids"][:] = -1, schema.ASSET_NONE, -1
     for a, name in enumerate(names):
       ep["asset_name"][a] = schema.placeholder_id(name)
       if name.startswith(_SCENE_PREFIXES):
