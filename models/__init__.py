@@ -1,0 +1,16 @@
+"""The VIMA agent and its baselines in Flax (spec vima-policy.md §3-§10).
+
+Public API: configs (`get_config`, sizes tables), the batch format (`Batch`, `Prompt`, `Images`,
+`make_prompt_layout`), models (`make_model`, `MODELS`, `VIMAPolicy`, ...), the loss (`loss_fn`)
+and action conversions (`models.action`). Object crops: `extract_objects` (host) and
+`extract_objects_jax`.
+"""
+from models import action
+from models.baselines import (MODELS, FlamingoPolicy, GatoPolicy, GPTDecoderPolicy, GPTPolicy,
+                              ObjectPerceiverPolicy, make_model)
+from models.controller import GPTStack, XAttnGPT
+from models.obj_encoder import ObjectEncoder, area_resize, extract_objects, extract_objects_jax
+from models.sizes import (ALL_MODELS, ALL_SIZES, SATTN_SIZES, XATTN_SIZES, ModelConfig,
+                          get_config)
+from models.vima import (Batch, Images, Prompt, VIMAPolicy, check_prompt_fits, loss_fn,
+                         make_prompt_layout)

@@ -1,0 +1,223 @@
+"""The VIMA controller "XAttnGPT" (spec §6) and the decoder-only GPT-1 stack of the baselines.
+
+XAttnGPT, per layer i = 1..N_L: cross-attention (history queries -> prompt keys) then a causal GPT-1
+self-attention block:
+* `XAttention` (§6.2): pre-LN on the query only, bias-free projections, prompt K/V not normalised,
+  scores / sqrt(E / heads), residual; GEGLU FF `a + W2(GELU(W1 LN(a)) * (Wg a))` with the gate on
+  the un-normalised residual; no dropout.
+* `SABlock` (§6.3): post-LN, `n = LN1(x + attn(x))`, `LN2(n + W_out(GELU(W_fc n) * (W_g n)))`,
+  biases except the gate; dropout 0.1 on attention weights, attention output and MLP output.
+* inputs get `positions_embed[pos]` (512 rows) then dropout; the prompt gets
+  `xattn_positions_embed[pos_p]` (256 rows) added once (`prompt_features`). No final norm.
+* init (§6.8): every kernel and both position tables N(0, 0.02), biases 0, LayerNorm (1, 0).
+
+Masking: scores in float32; a masked key gets -1e30 and a future key float32.min, so every query
+with a valid key in its past gives exactly the released code's result (its -1e4 causal fill and
+float32.min padding fill underflow to 0 just the same), while a query whose whole past is masked
+falls back onto its masked past instead of the future: causality holds exactly.
+
+KV cache (incremental decoding, §8 [D]): `init_cache` precomputes the prompt K/V of every layer
+and allocates `S` history slots; `decode` appends new tokens at `cache["index"]`.
+Cache pytree: {"prompt_k"/"prompt_v": [N_L, B, L_p, h, d], "prompt_mask": [B, L_p],
+"k"/"v": [N_L, B, S, h, d], "mask": [B, S] bool, "index": int32 []}.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import linen as nn
+
+NEG_MASKED = -1e30
+NEG_FUTURE = float(jnp.finfo(jnp.float32).min)
+_init = nn.initializers.normal(0.02)
+
+
+def attention_bias(q_idx, k_idx, key_mask, causal: bool):
+  """Additive float32 bias [B, 1, Lq, Lk] from query/key slot indices [Lq], [Lk] and mask [B, Lk]."""
+  bias = jnp.where(key_mask[:, None, None, :], 0.0, NEG_MASKED)
+  if causal:
+    future = k_idx[None, :] > q_idx[:, None]
+    bias = jnp.where(future[None, None], NEG_FUTURE, bias)
+  return bias.astype(jnp.float32)
+
+
+def attend(q, k, v, bias, dropout=None, deterministic=True):
+  """q [B, Lq, h, d], k/v [B, Lk, h, d], bias [B, 1, Lq, Lk] -> [B, Lq, h*d]."""
+  d = q.shape[-1]
+  s = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32) / jnp.sqrt(
+      jnp.float32(d))
+  p = jax.nn.softmax(s + bias, axis=-1)
+  if dropout is not None:
+    p = dropout(p, deterministic=deterministic)
+  out = jnp.einsum("bhqk,bkhd->bqhd", p.astype(v.dtype), v)
+  return out.reshape(*out.shape[:2], -1)
+
+
+class XAttention(nn.Module):
+  embed_dim: int
+  heads: int
+  dtype: jnp.dtype = jnp.float32
+
+  def setup(self):
+    e, dt = self.embed_dim, self.dtype
+    self.layernorm = nn.LayerNorm(1e-5, dtype=dt)
+    self.query = nn.Dense(e, use_bias=False, kernel_init=_init, dtype=dt)
+    self.key_value = nn.Dense(2 * e, use_bias=False, kernel_init=_init, dtype=dt)
+    self.attention_out = nn.Dense(e, use_bias=False, kernel_init=_init, dtype=dt)
+    self.ln = nn.LayerNorm(1e-5, dtype=dt)
+    self.linear1 = nn.Dense(4 * e, use_bias=False, kernel_init=_init, dtype=dt)
+    self.gated_layer = nn.Dense(4 * e, use_bias=False, kernel_init=_init, dtype=dt)
+    self.linear2 = nn.Dense(e, use_bias=False, kernel_init=_init, dtype=dt)
+
+  def kv(self, prompt):
+    """prompt [B, L_p, E] -> (k, v) each [B, L_p, h, d]."""
+    kv = self.key_value(prompt)
+    k, v = jnp.split(kv, 2, axis=-1)
+    shape = (*prompt.shape[:2], self.heads, self.embed_dim // self.heads)
+    return k.reshape(shape), v.reshape(shape)
+
+  def __call__(self, x, k, v, prompt_bias):
+    q = self.query(self.layernorm(x)).reshape(*x.shape[:2], self.heads, -1)
+    a = self.attention_out(attend(q, k, v, prompt_bias)) + x
+    return a + self.linear2(nn.gelu(self.linear1(self.ln(a)), approximate=False) *
+                            self.gated_layer(a))
+
+
+class SABlock(nn.Module):
+  embed_dim: int
+  heads: int
+  dropout: float = 0.1
+  dtype: jnp.dtype = jnp.float32
+
+  def setup(self):
+    e, dt = self.embed_dim, self.dtype
+    self.c_attn = nn.Dense(3 * e, kernel_init=_init, dtype=dt)
+    self.c_proj = nn.Dense(e, kernel_init=_init, dtype=dt)
+    self.ln_1 = nn.LayerNorm(1e-5, dtype=dt)
+    self.c_fc = nn.Dense(4 * e, kernel_init=_init, dtype=dt)
+    self.gated_layer = nn.Dense(4 * e, use_bias=False, kernel_init=_init, dtype=dt)
+    self.mlp_proj = nn.Dense(e, kernel_init=_init, dtype=dt)
+    self.ln_2 = nn.LayerNorm(1e-5, dtype=dt)
+    self.attn_drop = nn.Dropout(self.dropout)
+    self.resid_drop = nn.Dropout(self.dropout)
+    self.mlp_drop = nn.Dropout(self.dropout)
+
+  def qkv(self, x):
+    q, k, v = jnp.split(self.c_attn(x), 3, axis=-1)
+    shape = (*x.shape[:2], self.heads, self.embed_dim // self.heads)
+    return q.reshape(shape), k.reshape(shape), v.reshape(shape)
+
+  def finish(self, x, q, k, v, bias, deterministic):
+    a = self.resid_drop(self.c_proj(attend(q, k, v, bias, self.attn_drop, deterministic)),
+                        deterministic=deterministic)
+    n = self.ln_1(x + a)
+    f = self.mlp_proj(nn.gelu(self.c_fc(n), approximate=False) * self.gated_layer(n))
+    return self.ln_2(n + self.mlp_drop(f, deterministic=deterministic))
+
+  def __call__(self, x, bias, deterministic=True):
+    q, k, v = self.qkv(x)
+    return self.finish(x, q, k, v, bias, deterministic)
+
+
+class XAttnGPT(nn.Module):
+  """History x [B, L, E] with masks/positions, attending to prompt features [B, L_p, E]."""
+
+  embed_dim: int
+  n_layers: int
+  xattn_heads: int
+  sattn_heads: int
+  dropout: float = 0.1
+  n_positions: int = 512
+  n_prompt_positions: int = 256
+  dtype: jnp.dtype = jnp.float32
+
+  def setup(self):
+    e, dt = self.embed_dim, self.dtype
+    self.positions_embed = nn.Embed(self.n_positions, e, embedding_init=_init)
+    self.xattn_positions_embed = nn.Embed(self.n_prompt_positions, e, embedding_init=_init)
+    self.xattns = [XAttention(e, self.xattn_heads, dt) for _ in range(self.n_layers)]
+    self.h = [SABlock(e, self.sattn_heads, self.dropout, dt) for _ in range(self.n_layers)]
+    self.drop = nn.Dropout(self.dropout)
+
+  def prompt_features(self, prompt, prompt_pos):
+    """prompt [B, L_p, E], ids [B, L_p] -> prompt + table[ids] (what every layer's K/V sees)."""
+    return (prompt + self.xattn_positions_embed(prompt_pos)).astype(self.dtype)
+
+  def _embed(self, x, pos, deterministic):
+    x = (x + self.positions_embed(pos)).astype(self.dtype)
+    return self.drop(x, deterministic=deterministic)
+
+  def __call__(self, x, mask, pos, prompt, prompt_mask, deterministic=True):
+    """x [B, L, E], mask/pos [B, L], prompt (with positions) [B, L_p, E] -> [B, L, E]."""
+    length = x.shape[1]
+    idx = jnp.arange(length)
+    self_bias = attention_bias(idx, idx, mask, causal=True)
+    p_bias = attention_bias(idx, jnp.arange(prompt.shape[1]), prompt_mask, causal=False)
+    x = self._embed(x, pos, deterministic)
+    for xa, blk in zip(self.xattns, self.h):
+      k, v = xa.kv(prompt)
+      x = blk(xa(x, k, v, p_bias), self_bias, deterministic)
+    return x
+
+  def init_cache(self, prompt, prompt_mask, max_len: int):
+    """Precomputes prompt K/V per layer and allocates `max_len` empty history slots."""
+    b = prompt.shape[0]
+    ks, vs = zip(*[xa.kv(prompt) for xa in self.xattns])
+    h, d = self.sattn_heads, self.embed_dim // self.sattn_heads
+    zeros = jnp.zeros((self.n_layers, b, max_len, h, d), self.dtype)
+    return dict(prompt_k=jnp.stack(ks), prompt_v=jnp.stack(vs), prompt_mask=prompt_mask,
+                k=zeros, v=zeros, mask=jnp.zeros((b, max_len), bool),
+                index=jnp.zeros((), jnp.int32))
+
+  def decode(self, x, mask, pos, cache):
+    """Appends x [B, L_new, E] (mask/pos [B, L_new]) at cache["index"]; returns (out, cache)."""
+    n_new, start = x.shape[1], cache["index"]
+    max_len = cache["k"].shape[2]
+    q_idx = start + jnp.arange(n_new)
+    key_mask = jax.lax.dynamic_update_slice(cache["mask"], mask, (0, start))
+    self_bias = attention_bias(q_idx, jnp.arange(max_len), key_mask, causal=True)
+    p_bias = attention_bias(q_idx, jnp.arange(cache["prompt_k"].shape[2]),
+                            cache["prompt_mask"], causal=False)
+    x = self._embed(x, pos, True)
+    new_k, new_v = [], []
+    for i, (xa, blk) in enumerate(zip(self.xattns, self.h)):
+      y = xa(x, cache["prompt_k"][i], cache["prompt_v"][i], p_bias)
+      q, k, v = blk.qkv(y)
+      k_all = jax.lax.dynamic_update_slice(cache["k"][i], k.astype(cache["k"].dtype),
+                                           (0, start, 0, 0))
+      v_all = jax.lax.dynamic_update_slice(cache["v"][i], v.astype(cache["v"].dtype),
+                                           (0, start, 0, 0))
+      x = blk.finish(y, q, k_all, v_all, self_bias, True)
+      new_k.append(k_all)
+      new_v.append(v_all)
+    cache = dict(cache, k=jnp.stack(new_k), v=jnp.stack(new_v), mask=key_mask,
+                 index=start + n_new)
+    return x, cache
+
+
+class GPTStack(nn.Module):
+  """Decoder-only GPT-1 stack of the Gato/GPT baselines: positions (512) + dropout + N_L SABlocks.
+
+  The released model also allocates an unused 40,478 x E token table; it is not allocated here
+  (see sizes.GPT1_VOCAB for counting it).
+  """
+
+  embed_dim: int
+  n_layers: int
+  heads: int
+  dropout: float = 0.1
+  n_positions: int = 512
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x, mask, pos, deterministic=True):
+    length = x.shape[1]
+    idx = jnp.arange(length)
+    bias = attention_bias(idx, idx, mask, causal=True)
+    x = x + nn.Embed(self.n_positions, self.embed_dim, embedding_init=_init,
+                     name="positions_embed")(pos)
+    x = nn.Dropout(self.dropout)(x.astype(self.dtype), deterministic=deterministic)
+    for i in range(self.n_layers):
+      x = SABlock(self.embed_dim, self.heads, self.dropout, self.dtype, name=f"h_{i}")(
+          x, bias, deterministic)
+    return x

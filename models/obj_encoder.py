@@ -1,0 +1,271 @@
+"""Object tokens (spec §3.2-3.5): crop extraction from RGB + segmentation, and the object encoder.
+
+Crop extraction (§3.2-3.3), the same formula in numpy (`extract_objects`, host side, for the data
+pipeline) and JAX (`extract_objects_jax`, jittable, vmappable):
+* an object is visible in a view when >= 2 pixels carry its id; its box is inclusive
+  (x_min..x_max, y_min..y_max), bbox = [floor((x_min+x_max)/2), floor((y_min+y_max)/2),
+  y_max-y_min, x_max-x_min] (int32 pixels);
+* the crop is zero-padded to a square (floor(d/2) before, the rest after) and area-resized to
+  32x32: every output pixel is the mean of the source over its footprint with exact fractional
+  overlaps, computed in integers and rounded half up. This equals OpenCV INTER_AREA exactly for
+  integer down-scaling factors (and integer up-scaling, which is pixel replication); for other
+  factors it is the exact box filter (OpenCV's fixed-point weights may differ by one grey level);
+* visible objects keep their id-list order, then padding slots (zero crop, zero box, mask False).
+  This is the observation rule; the prompt rule (skip invisible, pad to the slot count) gives the
+  same arrays for a fixed slot count.
+
+`ObjectEncoder` (§3.5): one CLIP-style crop ViT shared by both views, a bbox MLP and a fusion Linear
+per view (no view embedding); output front tokens then top tokens.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import linen as nn
+
+CROP = 32
+IMAGE_HW = (128, 256)
+BBOX_DIVISORS = (256.0, 128.0, 128.0, 256.0)  # x_c / W, y_c / H, h / H, w / W (§3.4)
+PIXEL_MEAN = (0.3471, 0.3429, 0.3383)
+PIXEL_STD = (0.3011, 0.2961, 0.2956)
+VIEWS = ("front", "top")
+
+# PyTorch-default-like Linear init (kaiming-uniform a=sqrt(5) -> U(+-1/sqrt(fan_in))).
+torch_linear = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
+
+
+# ----------------------------------------------------------------------------- crop extraction
+def _axis_weights(xp, lo, hi, pad_before, side, n):
+  """Integer overlap weights [CROP, n]: output row i vs source row, in units of 1/CROP pixel."""
+  coord = xp.arange(n)
+  r = coord - lo + pad_before  # index inside the square-padded crop
+  i = xp.arange(CROP)[:, None]
+  ov = xp.minimum((i + 1) * side, CROP * (r + 1)) - xp.maximum(i * side, CROP * r)
+  ov = xp.maximum(ov, 0)
+  return xp.where((coord >= lo) & (coord <= hi), ov, 0).astype(xp.int32)
+
+
+def _crop_and_box(xp, rgb, segm, obj_id):
+  """One object in one view -> (visible bool, bbox int32 [4], crop uint8 [3, 32, 32])."""
+  _, h, w = rgb.shape
+  m = segm == obj_id
+  visible = m.sum() >= 2
+  ys, xs = xp.arange(h)[:, None], xp.arange(w)[None, :]
+  x_min = xp.where(m, xs, w).min()
+  x_max = xp.where(m, xs, -1).max()
+  y_min = xp.where(m, ys, h).min()
+  y_max = xp.where(m, ys, -1).max()
+  ch, cw = y_max - y_min + 1, x_max - x_min + 1
+  side = xp.maximum(xp.maximum(ch, cw), 1)
+  wy = _axis_weights(xp, y_min, y_max, (side - ch) // 2, side, h)
+  wx = _axis_weights(xp, x_min, x_max, (side - cw) // 2, side, w)
+  num = xp.einsum("iy,cyx,jx->cij", wy, rgb.astype(xp.int32), wx)
+  crop = ((2 * num + side * side) // (2 * side * side)).astype(xp.uint8)
+  bbox = xp.stack([(x_min + x_max) // 2, (y_min + y_max) // 2, y_max - y_min, x_max - x_min])
+  crop = xp.where(visible, crop, 0).astype(xp.uint8)
+  bbox = xp.where(visible, bbox, 0).astype(xp.int32)
+  return visible, bbox, crop
+
+
+def area_resize(img: np.ndarray, out: int = CROP) -> np.ndarray:
+  """Area resize of a square uint8 HWC image to out x out (the same integer box filter)."""
+  if out != CROP or img.shape[0] != img.shape[1]:
+    raise ValueError(f"area_resize takes square images and out={CROP}, got {img.shape}, {out}")
+  s = img.shape[0]
+  wts = _axis_weights(np, 0, s - 1, 0, s, s)
+  num = np.einsum("iy,yxc,jx->ijc", wts, img.astype(np.int64), wts)
+  return ((2 * num + s * s) // (2 * s * s)).astype(np.uint8)
+
+
+def extract_objects(rgb: np.ndarray, segm: np.ndarray, obj_ids, n_slots: int):
+  """Host version. rgb uint8 [3, H, W], segm [H, W], obj_ids: list of ids (order kept).
+
+  Returns crops uint8 [n_slots, 3, 32, 32], bbox int32 [n_slots, 4], mask bool [n_slots]: visible
+  objects first in id order, then padding. Raises if more than n_slots objects are visible.
+  """
+  rgb, segm = np.asarray(rgb), np.asarray(segm)
+  if rgb.ndim != 3 or rgb.shape[0] != 3 or segm.shape != rgb.shape[1:]:
+    raise ValueError(f"need rgb [3, H, W] and segm [H, W], got {rgb.shape} and {segm.shape}")
+  crops = np.zeros((n_slots, 3, CROP, CROP), np.uint8)
+  bbox = np.zeros((n_slots, 4), np.int32)
+  mask = np.zeros((n_slots,), bool)
+  k = 0
+  for oid in obj_ids:
+    vis, b, c = _crop_and_box(np, rgb, segm, oid)
+    if not vis:
+      continue
+    if k >= n_slots:
+      raise ValueError(f"more than n_slots={n_slots} visible objects among ids {list(obj_ids)}")
+    crops[k], bbox[k], mask[k] = c, b, True
+    k += 1
+  return crops, bbox, mask
+
+
+def extract_objects_jax(rgb: jax.Array, segm: jax.Array, obj_ids: jax.Array):
+  """Jittable version for one view. obj_ids int32 [n] (use an id absent from segm, e.g. -1, for an
+  empty slot). Returns crops uint8 [n, 3, 32, 32], bbox int32 [n, 4], mask bool [n] with visible
+  objects first (stable), then padding."""
+  vis, bbox, crops = jax.vmap(lambda i: _crop_and_box(jnp, rgb, segm, i))(obj_ids)
+  order = jnp.argsort(~vis, stable=True)
+  return crops[order], bbox[order], vis[order]
+
+
+# ----------------------------------------------------------------------------- modules
+class MLP(nn.Module):
+  """Linear-ReLU-...-Linear with orthogonal init (gain sqrt 2; last layer `last_gain`), biases 0."""
+
+  hidden: int
+  out: int
+  depth: int = 2  # number of hidden layers
+  last_gain: float = float(np.sqrt(2.0))
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    for i in range(self.depth):
+      x = nn.Dense(self.hidden, dtype=self.dtype, name=f"dense_{i}",
+                   kernel_init=nn.initializers.orthogonal(np.sqrt(2.0)))(x)
+      x = nn.relu(x)
+    return nn.Dense(self.out, dtype=self.dtype, name=f"dense_{self.depth}",
+                    kernel_init=nn.initializers.orthogonal(self.last_gain))(x)
+
+
+def stacked_init(base):
+  """Applies an initializer independently to every group slice of a [G, ...] kernel."""
+  def init(key, shape, dtype=jnp.float32):
+    keys = jax.random.split(key, shape[0])
+    return jax.vmap(lambda k: base(k, shape[1:], dtype))(keys)
+  return init
+
+
+class StackedMLP(nn.Module):
+  """G independent MLPs evaluated as batched matmuls: x [..., G, in] -> [..., G, out].
+
+  Same parameters as G separate `MLP`s (kernels stacked as [G, in, out]); one einsum per layer
+  instead of G small matmuls (much faster to compile and to run). depth=0 is a stacked Linear.
+  """
+
+  groups: int
+  hidden: int
+  out: int
+  depth: int = 2
+  last_gain: float = float(np.sqrt(2.0))
+  last_init: object = None  # overrides the last layer's init (e.g. torch_linear)
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    for i in range(self.depth + 1):
+      last = i == self.depth
+      n_out = self.out if last else self.hidden
+      init = (self.last_init or nn.initializers.orthogonal(self.last_gain)) if last else \
+          nn.initializers.orthogonal(np.sqrt(2.0))
+      w = self.param(f"kernel_{i}", stacked_init(init), (self.groups, x.shape[-1], n_out))
+      b = self.param(f"bias_{i}", nn.initializers.zeros, (self.groups, n_out))
+      x = jnp.einsum("...gi,gio->...go", x.astype(self.dtype), w.astype(self.dtype)) + \
+          b.astype(self.dtype)
+      if not last:
+        x = nn.relu(x)
+    return x
+
+
+class CLIPBlock(nn.Module):
+  """Pre-LN residual block: x + MHA(LN(x)); x + MLP(LN(x)) with QuickGELU (§3.5)."""
+
+  width: int
+  heads: int
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x):
+    h = nn.LayerNorm(1e-5, dtype=self.dtype, name="ln_1")(x)
+    h = nn.MultiHeadDotProductAttention(
+        self.heads, dtype=self.dtype, name="attn", kernel_init=nn.initializers.xavier_uniform(),
+        deterministic=True)(h, h)
+    x = x + h
+    h = nn.LayerNorm(1e-5, dtype=self.dtype, name="ln_2")(x)
+    h = nn.Dense(4 * self.width, dtype=self.dtype, kernel_init=torch_linear, name="c_fc")(h)
+    h = h * jax.nn.sigmoid(1.702 * h)
+    return x + nn.Dense(self.width, dtype=self.dtype, kernel_init=torch_linear, name="c_proj")(h)
+
+
+class ViT(nn.Module):
+  """CLIP-style ViT. images float NHWC [N, H, W, 3] (already normalised).
+
+  pool="cls": class token + positions (1 + P), output LN_post(cls) @ proj -> [N, out_dim].
+  pool="patches": no class token, output LN_post(patches) @ proj -> [N, P, out_dim] (§10.2).
+  """
+
+  width: int = 768
+  layers: int = 4
+  heads: int = 24
+  patch: int = 16
+  out_dim: int = 768
+  pool: str = "cls"
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, images):
+    if self.pool not in ("cls", "patches"):
+      raise ValueError(f"unknown pool {self.pool!r}; choose from ['cls', 'patches']")
+    n = images.shape[0]
+    x = nn.Conv(self.width, (self.patch, self.patch), strides=self.patch, padding="VALID",
+                use_bias=False, dtype=self.dtype, kernel_init=torch_linear, name="conv1")(images)
+    x = x.reshape(n, -1, self.width)  # row-major patches
+    scale = self.width ** -0.5
+    if self.pool == "cls":
+      cls = self.param("cls_token", nn.initializers.normal(scale), (self.width,))
+      x = jnp.concatenate([jnp.broadcast_to(cls.astype(x.dtype), (n, 1, self.width)), x], 1)
+    pos = self.param("pos_embed", nn.initializers.normal(scale), (x.shape[1], self.width))
+    x = nn.LayerNorm(1e-5, dtype=self.dtype, name="ln_pre")(x + pos.astype(x.dtype))
+    for i in range(self.layers):
+      x = CLIPBlock(self.width, self.heads, self.dtype, name=f"blocks_{i}")(x)
+    if self.pool == "cls":
+      x = x[:, 0]
+    x = nn.LayerNorm(1e-5, dtype=self.dtype, name="ln_post")(x)
+    proj = self.param("projection", nn.initializers.normal(scale), (self.width, self.out_dim))
+    return x @ proj.astype(x.dtype)
+
+
+def normalize_pixels(chw_uint8: jax.Array, dtype=jnp.float32) -> jax.Array:
+  """uint8 [..., 3, H, W] -> normalised float [..., H, W, 3] (divide by 255, then mean/std)."""
+  x = jnp.moveaxis(chw_uint8, -3, -1).astype(jnp.float32) / 255.0
+  return ((x - jnp.asarray(PIXEL_MEAN)) / jnp.asarray(PIXEL_STD)).astype(dtype)
+
+
+class ObjectEncoder(nn.Module):
+  """Crop ViT + per-view bbox MLP + per-view fusion (§3.5).
+
+  Inputs: crops uint8 [..., V, N, 3, 32, 32], bbox int/float [..., V, N, 4] in pixels
+  ([x_c, y_c, h, w]), obj_mask bool [..., V, N]. Output tokens [..., V*N, E] (front slots, then
+  top) and mask bool [..., V*N]. Padding slots are encoded like any slot (black crop, zero box)
+  and excluded only through the mask, as in the released code.
+  """
+
+  embed_dim: int
+  vit_width: int = 768
+  vit_layers: int = 4
+  vit_heads: int = 24
+  vit_output_dim: int = 768
+  bbox_hidden: int = 768
+  patch: int = 16
+  dtype: jnp.dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, crops, bbox, obj_mask):
+    lead, n_views, n = crops.shape[:-5], crops.shape[-5], crops.shape[-4]
+    if n_views != len(VIEWS) or crops.shape[-3:] != (3, CROP, CROP):
+      raise ValueError(f"crops must be [..., {len(VIEWS)}, N, 3, {CROP}, {CROP}], got {crops.shape}")
+    vit = ViT(self.vit_width, self.vit_layers, self.vit_heads, self.patch, self.vit_output_dim,
+              "cls", self.dtype, name="vit")
+    feats = vit(normalize_pixels(crops, self.dtype).reshape(-1, CROP, CROP, 3))
+    feats = feats.reshape(*lead, n_views, n, self.vit_output_dim)
+    box = jnp.swapaxes(bbox.astype(jnp.float32) / jnp.asarray(BBOX_DIVISORS), -2, -3)
+    b = StackedMLP(n_views, self.bbox_hidden, self.bbox_hidden, 2, dtype=self.dtype,
+                   name="bbox_mlp")(box)  # [..., N, V, 768], one MLP per view
+    f = jnp.concatenate([jnp.swapaxes(feats, -2, -3), b.astype(feats.dtype)], -1)
+    tokens = StackedMLP(n_views, 0, self.embed_dim, 0, last_init=torch_linear, dtype=self.dtype,
+                        name="fusion")(f)  # per-view Linear(768 + 768 -> E)
+    tokens = jnp.swapaxes(tokens, -2, -3).reshape(*lead, n_views * n, self.embed_dim)
+    return tokens, obj_mask.reshape(*lead, n_views * n)
