@@ -217,7 +217,8 @@ class World:
     state = WorldState(data=d, layout=layout, hold_qpos=hold, held=jnp.asarray(-1, jnp.int32),
                        held_rel=jnp.array([0.0, 0, 0, 1, 0, 0, 0]),
                        world_id=jnp.asarray(world_id, jnp.int32))
-    return state.replace(data=mjx.forward(self.model(state), d))
+    # Kinematics only (poses, sites, camera frames): contacts appear after the first step.
+    return state.replace(data=mjx.kinematics(self.model(state), d))
 
   def step(self, state: WorldState, ctrl: jnp.ndarray | None = None, nstep: int = 1) -> WorldState:
     """Advances `nstep` physics steps of 1/240 s with arm joint targets `ctrl` [6]."""
@@ -237,13 +238,14 @@ class World:
 
   # ---------------------------------------------------------------------------- suction hook
   def attach(self, state: WorldState, slot: jnp.ndarray) -> WorldState:
-    """Welds `slot` to the suction cup at the current relative pose (only an active, movable
-    slot, and only when nothing is held; otherwise returns the state unchanged)."""
+    """Welds `slot` to the suction cup at the current relative pose: only an active, movable slot
+    of a suction env, and only when nothing is held; otherwise returns the state unchanged."""
     ix, d = self.ix, state.data
     if not ix.has_arm:
       raise WorldError("attach needs the arm (WorldConfig.with_arm=True)")
     slot = jnp.asarray(slot, jnp.int32)
-    ok = state.layout.active[slot] & ~state.layout.fixed[slot] & (state.held < 0)
+    lay = state.layout
+    ok = lay.active[slot] & ~lay.fixed[slot] & (state.held < 0) & (lay.ee == L.SUCTION)
     sb, ob = ix.suction_body, jnp.asarray(ix.slot_body)[slot]
     rel_p = d.xmat[sb].T @ (d.xpos[ob] - d.xpos[sb])
     rel_q = _quat_mul(_quat_conj(d.xquat[sb]), d.xquat[ob])
