@@ -100,9 +100,10 @@ def test_failed_attempts_counted_and_discarded(small):
 def test_reader_iteration_index_and_grain(small):
   out, _ = small
   ds = open_dataset(out)
-  a = [int(e["attempt"]) * 100 + int(e["task_id"]) for e in ds.iter_episodes(shuffle=True, seed=3, fields=["attempt", "task_id"])]
-  b = [int(e["attempt"]) * 100 + int(e["task_id"]) for e in ds.iter_episodes(shuffle=True, seed=3, fields=["attempt", "task_id"])]
-  c = [int(e["attempt"]) * 100 + int(e["task_id"]) for e in ds.iter_episodes(fields=["attempt", "task_id"])]
+  def keys(**kw):
+    return [int(e["attempt"]) * 100 + int(e["task_id"])
+            for e in ds.iter_episodes(fields=["attempt", "task_id"], **kw)]
+  a, b, c = keys(shuffle=True, seed=3), keys(shuffle=True, seed=3), keys()
   assert a == b and a != c and sorted(a) == sorted(c) and len(set(c)) == len(ds)
   rot = list(ds.iter_episodes(tasks=["rotate"], fields=["task_id"]))
   assert len(rot) == PER_TASK and all(e["task"] == "rotate" for e in rot)
@@ -112,8 +113,8 @@ def test_reader_iteration_index_and_grain(small):
     ds.episode(0, fields=["nope"])
   with pytest.raises(IndexError):
     ds[len(ds)]
-  np.testing.assert_array_equal(ds.column("num_steps"),
-                                [int(ds.episode(i, fields=["num_steps"])["num_steps"]) for i in range(len(ds))])
+  steps = [int(ds.episode(i, fields=["num_steps"])["num_steps"]) for i in range(len(ds))]
+  np.testing.assert_array_equal(ds.column("num_steps"), steps)
   idx = np.array([5, 0, len(ds) - 1, 9])
   batch = ds.read_batch(idx, fields=["obj_crop", "action_bins", "num_steps"])
   for j, i in enumerate(idx):
@@ -274,11 +275,14 @@ def test_object_view_boxes_order_and_padding():
   assert not v["bbox"][2:].any() and not v["crop"][2:].any()
   # the 4 x 10 crop is padded to 10 x 10 (3 rows before, 3 after) and enlarged 10 -> 32
   sq = objects.pad_to_square(rgb[10:14, 20:30])
-  assert sq.shape == (10, 10, 3) and not sq[:3].any() and not sq[7:].any() and (sq[3:7] == (200, 10, 10)).all()
+  assert sq.shape == (10, 10, 3) and not sq[:3].any() and not sq[7:].any()
+  assert (sq[3:7] == (200, 10, 10)).all()
   crop = v["crop"][0]
-  assert crop.shape == (32, 32, 3) and (crop[16, :, 0] == 200).all() and not crop[0].any() and not crop[-1].any()
+  assert crop.shape == (32, 32, 3) and (crop[16, :, 0] == 200).all()
+  assert not crop[0].any() and not crop[-1].any()
   # 64 -> 32 area resize of a horizontal ramp: each output column is the mean of two source columns
-  np.testing.assert_array_equal(v["crop"][1][:, :, 0], np.tile(np.rint((np.arange(0, 64, 2) * 3 + 1.5)), (32, 1)))
+  ramp = np.rint(np.arange(0, 64, 2) * 3 + 1.5)
+  np.testing.assert_array_equal(v["crop"][1][:, :, 0], np.tile(ramp, (32, 1)))
 
 
 def test_resize_area_matches_brute_force_supersampling():

@@ -15,5 +15,6 @@ __all__ = [
     "ACTION_BINS", "ACTION_KEYS", "PARTITIONS", "PLACEHOLDER_NAMES", "TASK_NAMES", "TRAIN_TASKS",
     "DataConfig", "Dataset", "DatasetError", "EpisodeRequest", "EpisodeSource", "GrainSource",
     "SchemaError", "decode_prompt", "discretize_actions", "field_specs", "object_view",
-    "object_view_jax", "object_views", "object_views_jax", "open_dataset", "prompt_pieces", "resize_area", "undiscretize_bins",
+    "object_view_jax", "object_views", "object_views_jax", "open_dataset", "prompt_pieces",
+    "resize_area", "undiscretize_bins",
 ]
