@@ -54,9 +54,9 @@ def default_config() -> Config:
   return Config()
 
 
-def _pair(key, drag, dtex, not_type, not_tex):
+def _pair(rs, drag, dtex, not_type, not_tex):
   """A uniform (type, texture) pair other than (not_type, not_tex), its sampled size."""
-  k1, k2 = jax.random.split(key)
+  k1 = k2 = rs
   allowed = ~((jnp.asarray(drag)[:, None] == not_type) & (jnp.asarray(dtex)[None, :] == not_tex))
   t, x, ok = pl.choice_pair(k1, drag, dtex, allowed)
   return t, x, base.sample_size(k2, t), ok
@@ -78,20 +78,20 @@ def sample(key, cfg: Config) -> base.Episode:
   drag, dtex = base.ids(cfg.possible_dragged_obj), base.tex_ids(cfg.possible_dragged_obj_texture)
   npts = cfg.num_possible_motion_points
   pts = jnp.asarray(motion_points(cfg.circle_radius, npts))
-  ks = jax.random.split(key, 8)
-  v0 = jax.random.randint(ks[0], (), 0, npts)
-  steps = jnp.where(jax.random.bernoulli(ks[1], 0.5, (NUM_FRAMES - 1,)), 1, -1)
+  rs = base.Stream(key)
+  v0 = rs.randint((), 0, npts)
+  steps = jnp.where(rs.uniform((NUM_FRAMES - 1,)) < 0.5, 1, -1)
   verts = jnp.mod(v0 + jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(steps)]), npts)
 
-  mt, mx = pl.choice(ks[2], drag), pl.choice(ks[3], dtex)
-  msz = base.sample_size(ks[4], mt)
-  ct, cx, csz, ok1 = _pair(ks[5], drag, dtex, mt, mx)
+  mt, mx = pl.choice(rs, drag), pl.choice(rs, dtex)
+  msz = base.sample_size(rs, mt)
+  ct, cx, csz, ok1 = _pair(rs, drag, dtex, mt, mx)
   sc = pl.empty_scene(ee=EE)
   sc = pl.put(sc, 0, mt, msz, mx, False, pts[verts[0]], 0.0)
   sc = pl.put(sc, 1, ct, csz, cx, False, jnp.asarray(CENTRE), 0.0)
 
   # Frames: the moving object at vertex i, plus an independently sampled centre object.
-  ft, fx, fsz, ok2 = _pair(ks[6], drag, dtex, mt, mx)
+  ft, fx, fsz, ok2 = _pair(rs, drag, dtex, mt, mx)
   entries = [("dragged_obj", prompts.OBJECT, prompts.object_image(mt, sc.size[0], mx))]
   for i in range(NUM_FRAMES):
     fr = pl.put(pl.empty_scene(ee=EE), 0, mt, msz, mx, False, pts[verts[i]], 0.0)

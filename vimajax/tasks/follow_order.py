@@ -80,19 +80,19 @@ def sample(key, cfg: Config) -> base.Episode:
   drag, dtex = base.ids(cfg.possible_dragged_obj), base.tex_ids(cfg.possible_dragged_obj_texture)
   if len(dtex) < NUM_POS or len(drag) < 2:
     raise base.TaskError(f"{NAME} needs >= {NUM_POS} textures and >= 2 types")
-  ks = jax.random.split(key, 8)
-  t = pl.choice(ks[0], drag)
-  sz = base.sample_size(ks[1], t)
-  texs = pl.choice_distinct(ks[2], dtex, NUM_POS)
+  rs = base.Stream(key)
+  t = pl.choice(rs, drag)
+  sz = base.sample_size(rs, t)
+  texs = pl.choice_distinct(rs, dtex, NUM_POS)
   h = base.geometry_size(t, sz)[2]
   ok = sz[0] < 0.25  # VIMA rejects a setup whose spacing is not larger than the object
   sc = pl.empty_scene(ee=EE)
   for k in range(NUM_POS):
     sc = pl.put(sc, k, t, sz, texs[k], False, jnp.asarray(POS_XY[k]), 0.0)
-  xt, _ = pl.choice_masked(ks[3], drag, jnp.asarray(drag) != t)
-  xsz = base.sample_size(ks[4], xt)
-  sc = pl.place(ks[5], sc, NUM_POS, xt, xsz, pl.choice(ks[6], dtex), False)
-  seq = jax.random.randint(ks[7], (), 0, SEQ_OBJ.shape[0])
+  xt, _ = pl.choice_masked(rs, drag, jnp.asarray(drag) != t)
+  xsz = base.sample_size(rs, xt)
+  sc = pl.place(rs, sc, NUM_POS, xt, xsz, pl.choice(rs, dtex), False)
+  seq = rs.randint((), 0, SEQ_OBJ.shape[0])
 
   entries = []
   frames = jnp.asarray(SEQ_FRAMES)[seq]  # [F, 3, 2]

@@ -63,26 +63,26 @@ def sample(key, cfg: Config) -> base.Episode:
       cfg.possible_base_obj_texture)
   if len(drag) * len(dtex) < ROWS * COLS:
     raise base.TaskError("manipulate_old_neighbor needs at least 6 (type, texture) pairs")
-  ks = jax.random.split(key, 8)
+  rs = base.Stream(key)
   ncell = ROWS * COLS
-  target = jax.random.randint(ks[0], (), 0, ncell)
+  target = rs.randint((), 0, ncell)
   r, c = target // COLS, target % COLS
   nr, nc = r + jnp.asarray(D_ROW), c + jnp.asarray(D_COL)
   valid_dir = (nr >= 0) & (nr < ROWS) & (nc >= 0) & (nc < COLS)
-  direction, _ = pl.choice_masked(ks[1], jnp.arange(4), valid_dir)
+  direction, _ = pl.choice_masked(rs, jnp.arange(4), valid_dir)
   neighbour = nr[direction] * COLS + nc[direction]
   cells = jnp.arange(ncell)
-  empty, _ = pl.choice_masked(ks[2], cells, (cells != target) & (cells != neighbour))
+  empty, _ = pl.choice_masked(rs, cells, (cells != target) & (cells != neighbour))
 
   # Six distinct (type, texture) pairs, assigned to the cells in row-major order.
-  _, flat = jax.lax.top_k(jax.random.gumbel(ks[3], (len(drag) * len(dtex),)), ncell)
+  _, flat = jax.lax.top_k(rs.gumbel((len(drag) * len(dtex),)), ncell)
   types = jnp.asarray(drag)[flat // len(dtex)]
   texs = jnp.asarray(dtex)[flat % len(dtex)]
-  sizes = jax.vmap(base.sample_size)(jax.random.split(ks[4], ncell), types)
+  sizes = jnp.stack([base.sample_size(rs, types[c]) for c in range(ncell)])
 
   sc = pl.empty_scene(ee=EE)
-  ct, ctex = pl.choice(ks[5], bas), pl.choice(ks[6], btex)
-  sc = put_ref(sc, 0, ct, base.sample_size(ks[7], ct), ctex, True, jnp.asarray(CONTAINER_XY))
+  ct, ctex = pl.choice(rs, bas), pl.choice(rs, btex)
+  sc = put_ref(sc, 0, ct, base.sample_size(rs, ct), ctex, True, jnp.asarray(CONTAINER_XY))
   filled = cells != empty
   slot_of_cell = jnp.where(filled, jnp.cumsum(filled), -1)  # [6] slot 1.. in row-major order
   for cell in range(ncell):  # put accepts a traced slot index

@@ -54,16 +54,16 @@ def sample(key, cfg: Config) -> base.Episode:
       cfg.possible_base_obj_texture)
   if len(btex) < NUM_CONTAINERS:
     raise base.TaskError(f"{NAME} needs >= {NUM_CONTAINERS} base textures, got {len(btex)}")
-  ks = jax.random.split(key, 8)
-  order = jax.random.permutation(ks[0], NUM_CONTAINERS)  # container i -> grid slot order[i]
-  ct = pl.choice(ks[1], bas)
-  csz = base.sample_size(ks[2], ct)
-  ctex = pl.choice_distinct(ks[3], btex, NUM_CONTAINERS)
+  rs = base.Stream(key)
+  order = jnp.argsort(rs.uniform((NUM_CONTAINERS,)))  # container i -> grid slot order[i]
+  ct = pl.choice(rs, bas)
+  csz = base.sample_size(rs, ct)
+  ctex = pl.choice_distinct(rs, btex, NUM_CONTAINERS)
   sc = pl.empty_scene(ee=EE)
   for i in range(NUM_CONTAINERS):
     sc = put_ref(sc, i, ct, csz, ctex[i], True, jnp.asarray(SLOT_XY)[order[i]])
-  ot, otex = pl.choice(ks[4], drag), pl.choice(ks[5], dtex)
-  osz = base.sample_size(ks[6], ot)
+  ot, otex = pl.choice(rs, drag), pl.choice(rs, dtex)
+  osz = base.sample_size(rs, ot)
   oh = base.geometry_size(ot, osz)[2]
   floor = jnp.where(pl.isin(ct, RAISED), sc.size[0, 2], 0.0)
   cref = sc.ref_xy()

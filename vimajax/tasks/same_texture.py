@@ -8,6 +8,10 @@ Tolerance. VIMA sets `pos_eps` to 0.0875 the first time a bowl container is samp
 restores 0.125 for later episodes of the same env instance (7.14 quirk). Episodes here are
 independent pure samples, so the bowl tolerance is applied **per episode**: 0.0875 when this
 episode's container is a bowl, else 0.125. This deliberately deviates from the sticky behaviour.
+
+Spawn deviation. The distractor is also kept at least `pos_eps` from both targets: VIMA's
+distractor rule 2 compares every goal object (pending ones too) with the distractor, so a spawn
+closer than `pos_eps` fails at the first step whatever the agent does (rare in VIMA as well).
 """
 from __future__ import annotations
 
@@ -62,10 +66,10 @@ def sample_scene(key, cfg, by: str = "texture"):
   bas = base.ids(cfg.possible_base_obj)
   dtex, btex = base.tex_ids(cfg.possible_dragged_obj_texture), base.tex_ids(
       cfg.possible_base_obj_texture)
-  ks = jax.random.split(key, 16)
-  ctex = pl.choice(ks[0], btex)
-  ct = pl.choice(ks[1], bas)
-  sc = pl.place(ks[2], pl.empty_scene(ee=EE), 0, ct, base.sample_size(ks[3], ct), ctex, True)
+  rs = base.Stream(key)
+  ctex = pl.choice(rs, btex)
+  ct = pl.choice(rs, bas)
+  sc = pl.place(rs, pl.empty_scene(ee=EE), 0, ct, base.sample_size(rs, ct), ctex, True)
   slot0 = jnp.arange(MAX_OBJECTS) == 0
   cref = sc.ref_xy()
 
@@ -74,7 +78,7 @@ def sample_scene(key, cfg, by: str = "texture"):
   ok = jnp.asarray(True)
   tgt_tex = []
   for i in range(NUM_TARGETS):
-    kt, kx, ksz, kp = jax.random.split(ks[4 + i], 4)
+    kt = kx = ksz = kp = rs
     if by == "texture":
       t, tx = pl.choice(kt, drag), ctex
     else:
@@ -86,7 +90,7 @@ def sample_scene(key, cfg, by: str = "texture"):
     rule = lambda xy, sz=sz: pl.apart_ok(xy, sz, cref, sc.sample_size, slot0)
     sc = pl.place(kp, sc, 1 + i, t, sz, tx, False, candidate_ok=rule)
 
-  kt, kx, ksz, kp = jax.random.split(ks[8], 4)
+  kt = kx = ksz = kp = rs
   if by == "texture":
     xt = pl.choice(kt, drag)
   else:
@@ -95,7 +99,13 @@ def sample_scene(key, cfg, by: str = "texture"):
   tex_ok = ~pl.isin(jnp.asarray(dtex), jnp.stack(tgt_tex))
   xx, ok_tex = pl.choice_masked(kx, dtex, tex_ok)
   xsz = base.sample_size(ksz, xt)
-  rule = lambda xy: pl.apart_ok(xy, xsz, cref, sc.sample_size, slot0)
+  eps = episode_pos_eps(cfg, ct)
+  tgt = (jnp.arange(MAX_OBJECTS) >= 1) & (jnp.arange(MAX_OBJECTS) <= NUM_TARGETS)
+
+  def rule(xy):
+    far = jnp.linalg.norm(xy[:, None, :] - sc.ref_xy()[None, :, :], axis=-1) >= eps  # [K, S]
+    return pl.apart_ok(xy, xsz, cref, sc.sample_size, slot0) & jnp.all(far | ~tgt, -1)
+
   sc = pl.place(kp, sc, 1 + NUM_TARGETS, xt, xsz, xx, False, candidate_ok=rule)
   sc = sc.replace(ok=sc.ok & ok & ok_tex)
 
@@ -106,9 +116,14 @@ def sample_scene(key, cfg, by: str = "texture"):
   return sc, goals, distractor
 
 
+def episode_pos_eps(cfg, container_type):
+  """This episode's tolerance: `bowl_pos_eps` for a bowl container, else `pos_eps`."""
+  return jnp.where(container_type == BOWL, cfg.bowl_pos_eps, cfg.pos_eps)
+
+
 def sample_with(key, cfg, name: str, by: str) -> base.Episode:
   sc, goals, distractor = sample_scene(key, cfg, by)
-  eps = jnp.where(sc.obj_type[0] == BOWL, cfg.bowl_pos_eps, cfg.pos_eps)
+  eps = episode_pos_eps(cfg, sc.obj_type[0])
   spec = prompts.build_spec([], [
       ("base_obj", prompts.OBJECT, prompts.object_image(sc.obj_type[0], sc.size[0], sc.texture[0]))])
   return base.make_episode(name, key, sc, goals, distractor, eps, spec)

@@ -8,7 +8,10 @@ point inside the line (latched by `constraint_check`, which the rollout calls ev
 steps) or too many blocks fail.
 
 Oracle (7.12): push the block of the first pending goal from its centre to the zone centre
-(x = ((x_c + 0.02) + 0.545) / 2 + 0.015, y = 0), identity rotations.
+(x = ((x_c + 0.02) + 0.545) / 2 + 0.015, y = 0), identity rotations (`oracle_vima`). The registry
+`oracle` deviates to reach 100% on the kinematic model: it aims past the zone centre by the
+distance the carried block stops short, and takes the first pending block whose push is clean
+(`sweeps.choose_push`).
 
 Deviation: blocks of one pile are kept `pile_min_center_dist` apart (VIMA draws them independently
 and lets them overlap, which PyBullet resolves by popping them apart at the first step).
@@ -56,10 +59,17 @@ constraint_check = sweeps.constraint_check
 def make_oracle(avoid_collateral: bool = True):
   def oracle(key, episode, state, obj_pos, obj_quat) -> base.Action:
     x = episode.fparams[sweeps.F_TARGET_X]
-    targets = jnp.stack([jnp.stack([x, 0.0]), jnp.stack([x, 0.05]), jnp.stack([x, -0.05]),
-                         jnp.stack([x - 0.03, 0.0])])  # [0] = VIMA's zone-centre target
-    s, t = sweeps.choose_push(episode, state, obj_pos, obj_quat,
-                              lambda xy: (targets, jnp.float32(0.0)), avoid_collateral)
+    vima = jnp.stack([x, 0.0])  # the zone centre
+
+    def candidates(xy):
+      # The block stops CARRY_SHORT before the push end: aim past the zone centre by that much
+      # so it ends there (VIMA's target leaves it short, off the zone when the line is far back).
+      d = vima - xy
+      d = d / jnp.maximum(jnp.linalg.norm(d), 1e-9)
+      aims = jnp.array([[0.0, 0.0], [0.0, 0.04], [0.0, -0.04], [0.02, 0.0]]) + vima
+      return aims + sweeps.CARRY_SHORT * d, jnp.float32(0.0), vima
+
+    s, t = sweeps.choose_push(episode, state, obj_pos, obj_quat, candidates, avoid_collateral)
     return sweeps.to_action(obj_pos[s, :2], t)
   return oracle
 

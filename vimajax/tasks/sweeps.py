@@ -30,6 +30,7 @@ Z_MAX = 0.3  # zone / line tests also need z < 0.3
 # Spec 1.6 push primitive.
 PUSH_BACKOFF = 0.02  # start 2 cm behind pose0
 PUSH_SHORT = 0.05  # stop 5 cm short of pose1
+CARRY_SHORT = PUSH_SHORT - 0.0025 - 0.015  # a carried block stops this far before pose1
 BLADE_HALF_WIDTH = 0.025  # 5 cm blade
 BLADE_HALF_THICK = 0.0025
 
@@ -114,13 +115,15 @@ def required_count(det, n):
   return jnp.where(c == 0, n, c)
 
 
-def sample_det(key, n):
-  """Uniform among the quantifiers whose count <= n, plus "all" (7.12). -> int32 []."""
+def sample_det(rs, n):
+  """Uniform among the quantifiers whose count <= n, plus "all" (7.12). rs: a base.Stream.
+  -> int32 []."""
   ok = (jnp.asarray(DET_COUNT) <= n)  # "all" has count 0, always allowed
-  return jax.random.choice(key, len(DETS), p=ok / ok.sum())
+  g = rs.gumbel((len(DETS),))
+  return jnp.argmax(jnp.where(ok, g, -jnp.inf)).astype(jnp.int32)
 
 
-def sample_pile(key, corner, spread, num: int, active, min_dist: float, tries: int = 16,
+def sample_pile(rs, corner, spread, num: int, active, min_dist: float, tries: int = 16,
                 keep_out=None):
   """Block centres of one pile: corner + U[0, spread)^2, kept inside the workspace.
 
@@ -131,10 +134,10 @@ def sample_pile(key, corner, spread, num: int, active, min_dist: float, tries: i
   (deviations, see the task docstrings). Returns xy [num, 2].
   """
   hi = jnp.minimum(corner + spread, jnp.asarray(WS_HIGH))
-  keys = jax.random.split(key, num)
+  u = rs.uniform((num, tries, 2))
 
   def body(placed, i):
-    cand = jax.random.uniform(keys[i], (tries, 2), minval=corner, maxval=hi)
+    cand = corner + (hi - corner) * u[i]
     d = jnp.linalg.norm(cand[:, None, :] - placed[None, :, :], axis=-1)  # [tries, num]
     mask = (jnp.arange(num) < i) & active
     ok = jnp.where(mask[None, :], d >= min_dist, True).all(-1)
@@ -184,7 +187,7 @@ def phase_target_13(xy):
 def phase_candidates_13(xy):
   """Router targets plus alternatives that keep the phase logic (for `choose_push`):
   phase 1 lanes further out, phase 2 straight along the block's own y or a wider lane, phase 3
-  points around the rectangle centre. Returns (targets [4, 2], priority = phase [])."""
+  points around the rectangle centre. Returns (targets [4, 2], priority = phase [], VIMA's [2])."""
   sgn = jnp.where(xy[1] < 0, -1.0, 1.0)
   ph = phase_13(xy)
   x1 = (X_14 + 0.75) / 2
@@ -196,7 +199,8 @@ def phase_candidates_13(xy):
   c3 = c3.at[1, 1].set(-0.05 * sgn)
   c = jnp.where(ph == 1, c1, jnp.where(ph == 2, c2, c3))
   c = jnp.where(ph == 3, c, c * jnp.array([1.0, 1.0]) * jnp.stack([jnp.ones(4), sgn * jnp.ones(4)], -1))
-  return c.at[0].set(phase_target_13(xy)), ph.astype(jnp.float32)
+  vima = phase_target_13(xy)
+  return c.at[0].set(vima), ph.astype(jnp.float32), vima
 
 
 def _corridor(obj_pos, movable, pose0_xy, pose1_xy):
@@ -282,14 +286,14 @@ def sample_sweep(key, cfg, name: str, *, touching: bool) -> base.Episode:
   probs = np.asarray(cfg.swept_count_probs, np.float32)
   if probs.shape != (MAX_SWEPT,) or abs(probs.sum() - 1) > 1e-6:
     raise base.TaskError(f"swept_count_probs must be 3 probabilities for 1-3 blocks, got {probs}")
-  ks = jax.random.split(key, 12)
-  n = 1 + jax.random.choice(ks[0], MAX_SWEPT, p=jnp.asarray(probs))
-  det = sample_det(ks[1], n)
+  rs = base.Stream(key)
+  n = 1 + jnp.sum(rs.uniform() > jnp.cumsum(jnp.asarray(probs))[:-1]).astype(jnp.int32)
+  det = sample_det(rs, n)
   req = required_count(det, n)
-  swept_tex = pl.choice(ks[2], dtex)
-  rect_tex = pl.choice(ks[3], btex)
-  line_tex, ok1 = pl.choice_masked(ks[4], btex, jnp.asarray(btex) != rect_tex)
-  dis_tex, ok2 = pl.choice_masked(ks[5], dtex, jnp.asarray(dtex) != swept_tex)
+  swept_tex = pl.choice(rs, dtex)
+  rect_tex = pl.choice(rs, btex)
+  line_tex, ok1 = pl.choice_masked(rs, btex, jnp.asarray(btex) != rect_tex)
+  dis_tex, ok2 = pl.choice_masked(rs, dtex, jnp.asarray(dtex) != swept_tex)
   if touching:
     rect_ref, rect_scale = jnp.array([0.39, 0.0]), (1.5, 0.86, 1.0)  # local x 0.3, local y 0.172
     line_len = 0.25 * cfg.constraint_length
@@ -301,8 +305,7 @@ def sample_sweep(key, cfg, name: str, *, touching: bool) -> base.Episode:
     lo, hi = cfg.constraint_range
     rect_ref, rect_scale = jnp.array([0.41, 0.0]), (1.35, 1.35, 1.0)
     line_len = 0.25 * 1.35
-    x_c = jax.random.uniform(ks[6], (), minval=0.41 + (lo - 0.5) * 0.27,
-                             maxval=0.41 + (hi - 0.5) * 0.27)
+    x_c = rs.uniform((), 0.41 + (lo - 0.5) * 0.27, 0.41 + (hi - 0.5) * 0.27)
     zone = zone_12(x_c)
     target_x = zone_centre_x_12(x_c)
     spread_d = 0.09
@@ -314,13 +317,13 @@ def sample_sweep(key, cfg, name: str, *, touching: bool) -> base.Episode:
               RECT_YAW, scaling=rect_scale)
   sc = pl.put(sc, 1, LINE, jnp.array([0.25, 0.04, 0.001]), line_tex, True, jnp.stack([x_c, 0.0]),
               RECT_YAW, scaling=(line_len / 0.25, 1.0, 1.0))
-  swap = jax.random.bernoulli(ks[7], 0.5).astype(jnp.int32)
+  swap = rs.bernoulli(0.5).astype(jnp.int32)
   corners = jnp.asarray(CORNERS)
   active = jnp.arange(MAX_SWEPT) < n
-  sxy = sample_pile(ks[8], corners[swap], 0.18, MAX_SWEPT, active, cfg.pile_min_center_dist)
-  dxy = sample_pile(ks[9], corners[1 - swap], spread_d, MAX_SWEPT, active, cfg.pile_min_center_dist,
+  sxy = sample_pile(rs, corners[swap], 0.18, MAX_SWEPT, active, cfg.pile_min_center_dist)
+  dxy = sample_pile(rs, corners[1 - swap], spread_d, MAX_SWEPT, active, cfg.pile_min_center_dist,
                     keep_out=zone if cfg.distractors_clear_of_zone else None)
-  yaws = jax.random.uniform(ks[10], (2, MAX_SWEPT), minval=0.0, maxval=2 * jnp.pi)
+  yaws = rs.uniform((2, MAX_SWEPT), 0.0, 2 * jnp.pi)
   bsz = jnp.full((3,), 0.03)
   goals = base.Goals.empty()
   zc = jnp.stack([(zone.x_lo + zone.x_hi) / 2, 0.0, 0.0])
@@ -411,8 +414,8 @@ def push_is_clean(episode, obj_pos, obj_quat, slot, target, pending_slots, num_s
 def choose_push(episode, state, obj_pos, obj_quat, candidates_fn, avoid_collateral: bool):
   """The block the oracle pushes and its push target.
 
-  candidates_fn: block xy [2] -> (targets [K, 2], priority []); targets[0] is VIMA's push target.
-  Without `avoid_collateral` this is VIMA's oracle: the first pending goal's block to targets[0].
+  candidates_fn: block xy [2] -> (targets [K, 2], priority [], VIMA's push target [2]).
+  Without `avoid_collateral` this is VIMA's oracle: the first pending goal's block to its target.
   With it (deviation), blocks are ranked by priority (higher first; e.g. the router's phase, so a
   block on its way is finished first) and then goal order, and the first (block, target) whose
   push `push_is_clean` is taken; if none is clean, VIMA's choice. Returns (slot [], target [2]).
@@ -420,13 +423,13 @@ def choose_push(episode, state, obj_pos, obj_quat, candidates_fn, avoid_collater
   g = episode.goals
   first = first_pending_block(episode, state)
   if not avoid_collateral:
-    return first, candidates_fn(obj_pos[first, :2])[0][0]
+    return first, candidates_fn(obj_pos[first, :2])[2]
 
   pending_slots = jnp.zeros(episode.layout.active.shape, bool).at[g.obj].max(state.remaining)
 
   def per_goal(i):
     s = g.obj[i]
-    targets, prio = candidates_fn(obj_pos[s, :2])
+    targets, prio, _ = candidates_fn(obj_pos[s, :2])
     clean = jax.vmap(lambda t: push_is_clean(episode, obj_pos, obj_quat, s, t,
                                                              pending_slots))(targets)
     return targets, prio, clean
@@ -439,7 +442,7 @@ def choose_push(episode, state, obj_pos, obj_quat, candidates_fn, avoid_collater
   ki = jnp.argmax(usable[gi])
   found = jnp.any(usable)
   slot = jnp.where(found, g.obj[gi], first)
-  fallback = candidates_fn(obj_pos[first, :2])[0][0]
+  fallback = candidates_fn(obj_pos[first, :2])[2]
   return slot, jnp.where(found, targets[gi, ki], fallback)
 
 

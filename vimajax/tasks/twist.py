@@ -55,16 +55,16 @@ def sample(key, cfg: Config) -> base.Episode:
   angles = np.asarray(cfg.possible_angles_of_rotation, np.float32)
   if np.any(angles <= base.ROT_EPS):
     raise base.TaskError(f"every twist angle must exceed 15°, got {cfg.possible_angles_of_rotation}")
-  ks = jax.random.split(key, 6 + NUM_TOTAL + N_SUPPORTS)
-  n = jax.random.randint(ks[0], (), 1, 3)
-  ai = jax.random.randint(ks[1], (), 0, len(angles))
+  rs = base.Stream(key)
+  n = rs.randint((), 1, 3)
+  ai = rs.randint((), 0, len(angles))
   theta = jnp.asarray(angles)[ai]
-  ttex = pl.choice(ks[2], dtex)
+  ttex = pl.choice(rs, dtex)
   other_tex = jnp.asarray(dtex) != ttex
   sc = pl.empty_scene(ee=EE)
   goals = base.Goals.empty()
   for i in range(NUM_TOTAL):
-    kt, kx, ksz, kp = jax.random.split(ks[6 + i], 4)
+    kt = kx = ksz = kp = rs
     t = pl.choice(kt, drag)
     xtex, _ = pl.choice_masked(kx, dtex, other_tex)
     is_target = i < n
@@ -75,13 +75,12 @@ def sample(key, cfg: Config) -> base.Episode:
 
   entries = []
   for i in range(N_SUPPORTS):
-    kt, kx, ksz, kxy, kyaw = jax.random.split(ks[6 + NUM_TOTAL + i], 5)
-    t = sc.obj_type[jax.random.randint(kt, (), 0, n)]
+    kx = ksz = rs
+    t = sc.obj_type[rs.randint((), 0, n)]
     tex, _ = pl.choice_masked(kx, dtex, other_tex)
     sz = base.sample_size(ksz, t)
-    ref = jax.random.uniform(kxy, (2,), minval=jnp.asarray(EXAMPLE_LOW),
-                             maxval=jnp.asarray(EXAMPLE_HIGH))
-    phi = jax.random.uniform(kyaw, (), minval=0.0, maxval=2 * jnp.pi)
+    ref = rs.uniform((2,), jnp.asarray(EXAMPLE_LOW), jnp.asarray(EXAMPLE_HIGH))
+    phi = rs.uniform((), 0.0, 2 * jnp.pi)
     for name, yaw in ((f"before_twist_{i + 1}", phi), (f"after_twist_{i + 1}", phi - theta)):
       centre = ref - base.rot2(yaw, jnp.asarray(base.ORIGIN)[t][:2])
       fr = pl.put(pl.empty_scene(ee=EE), 0, t, sz, tex, False, centre, yaw)
