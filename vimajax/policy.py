@@ -21,6 +21,7 @@ import dataclasses
 from typing import Any, Callable
 
 import jax
+import numpy as np
 import jax.numpy as jnp
 from flax import struct
 
@@ -107,8 +108,9 @@ def model_policy(model, params, obs_like, max_steps: int, name: str = "") -> Pol
     bins = jnp.stack([jnp.argmax(l[0], -1) for l in logits]).astype(jnp.int32)
     return dict(model=state, prev=bins), bins_to_action(bins)
 
-  return Policy(name or getattr(model, "cfg", None) and model.cfg.model or "model", init_carry,
-                act, needs_images=True, needs_prompt=True)
+  if not name:
+    name = model.cfg.model if hasattr(model, "cfg") else type(model).__name__
+  return Policy(name, init_carry, act, needs_images=True, needs_prompt=True)
 
 
 def random_policy() -> Policy:
@@ -126,3 +128,175 @@ def random_policy() -> Policy:
     return carry, clip_action(Action(p[0], ident, p[1], q))
 
   return Policy("random", lambda episode, prompt=None: jnp.zeros(()), act)
+
+
+# ------------------------------------------------------------------------------------------------
+# What a learned policy sees: observation images (every step, inside the rollout) and the prompt
+# (once, on the host before the rollout). Objects follow the training data (vimajax.data.objects):
+# per view, slots in segmentation-id order (slot i -> id 3 + i), visible objects first.
+
+IMAGE_FIELDS = ("crops", "bbox", "obj_mask", "rgb")
+
+
+def images_like(obs_slots: int, objects: bool, frames: bool, hw=(128, 256)):
+  """models.Images of zeros for one env's observation: crops [2, N, 3, 32, 32], bbox [2, N, 4],
+  obj_mask [2, N] (objects) and rgb [2, 3, H, W] (frames); unused fields None."""
+  from models.vima import Images
+  n, (h, w) = obs_slots, hw
+  return Images(crops=jnp.zeros((2, n, 3, 32, 32), jnp.uint8) if objects else None,
+                bbox=jnp.zeros((2, n, 4), jnp.int32) if objects else None,
+                obj_mask=jnp.zeros((2, n), bool) if objects else None,
+                rgb=jnp.zeros((2, 3, h, w), jnp.uint8) if frames else None)
+
+
+def _views_to_images(out: dict, n_slots: int, objects: bool, frames: bool, ids) -> dict:
+  """Host: render dict {"rgb": {cam: HWC}, "segm": {cam: HW}} -> numpy Images fields [V, ...]."""
+  from models.obj_encoder import VIEWS, extract_objects
+  res = {}
+  if objects:
+    parts = [extract_objects(np.moveaxis(out["rgb"][v], -1, 0), out["segm"][v], ids, n_slots)
+             for v in VIEWS]
+    res["crops"] = np.stack([p[0] for p in parts])
+    res["bbox"] = np.stack([p[1] for p in parts]).astype(np.int32)
+    res["obj_mask"] = np.stack([p[2] for p in parts])
+  if frames:
+    res["rgb"] = np.stack([np.moveaxis(out["rgb"][v], -1, 0) for v in VIEWS])
+  return res
+
+
+class CpuObserver:
+  """Observation images from `vimajax.render.CpuRenderer` through `jax.pure_callback` (one host
+  render per env and step: a host round trip, so CPU tests only; the GPU path is WarpObserver).
+
+  world: vimajax.world.World; obs_slots: object slots per view (>= MAX_OBJECTS); objects /
+  frames: which Images fields to fill (VIMA-style models / image baselines). The renderer's GL
+  context lives on one private thread: every render (callbacks run on XLA's threads, prompts on
+  the caller's) is handed to it. Call close() when done.
+  """
+
+  def __init__(self, world, obs_slots: int = 8, objects: bool = True, frames: bool = False,
+               height: int = 128, width: int = 256):
+    import concurrent.futures
+    from vimajax.layout import MAX_OBJECTS, SEG_FIRST_OBJECT
+    from vimajax.render import CpuRenderer
+    if obs_slots < MAX_OBJECTS:
+      raise ValueError(f"obs_slots={obs_slots} < MAX_OBJECTS={MAX_OBJECTS}")
+    self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="cpu-observer")
+    self.renderer = self._pool.submit(CpuRenderer, world, height, width).result()
+    self.world, self.obs_slots = world, obs_slots
+    self.objects, self.frames, self.hw = objects, frames, (height, width)
+    self.ids = [SEG_FIRST_OBJECT + i for i in range(MAX_OBJECTS)]
+
+  def like(self):
+    """models.Images of zeros with one env's observation shapes."""
+    return images_like(self.obs_slots, self.objects, self.frames, self.hw)
+
+  def close(self):
+    self._pool.submit(self.renderer.close).result()
+    self._pool.shutdown()
+
+  def host_images(self, layout, qpos, mode: str = "obs", n_slots: int | None = None) -> dict:
+    """Host: numpy Images fields [V, ...] of one layout (qpos None: the layout's poses)."""
+    out = self._pool.submit(self.renderer.render_one, layout, qpos, mode).result()
+    return _views_to_images(out, n_slots or self.obs_slots, self.objects, self.frames, self.ids)
+
+  def qpos(self, episode, pos, quat):
+    """Traced: the world qpos with active slots at the given poses (others parked)."""
+    w, lay = self.world, episode.layout
+    hold = w.slot_hold_pose(lay)
+    slots = jnp.where(lay.active[:, None], jnp.concatenate([pos, quat], -1), hold)
+    return w.reset_qpos(lay).at[jnp.asarray(w.ix.slot_qpos)].set(slots)
+
+  def __call__(self, episode, pos, quat, es=None):
+    from models.vima import Images
+    like = self.like()
+    fields = [k for k in IMAGE_FIELDS if getattr(like, k) is not None]
+    shapes = tuple(jax.ShapeDtypeStruct(getattr(like, k).shape, getattr(like, k).dtype)
+                   for k in fields)
+
+    def host(layout, qpos):
+      f = self.host_images(jax.tree.map(np.asarray, layout), np.asarray(qpos))
+      return tuple(np.asarray(f[k], s.dtype) for k, s in zip(fields, shapes))
+
+    out = jax.pure_callback(host, shapes, episode.layout, self.qpos(episode, pos, quat),
+                            vmap_method="sequential")
+    return Images(**dict(zip(fields, out)))
+
+
+class WarpObserver:
+  """GPU: the MJX-Warp ray tracer inside the rollout (needs PhysicsExecutor: `es` is the
+  WorldState). Per env, as `vimajax.render.WarpRenderer.render` does under its vmap.
+  UNTESTED here (no GPU on the development machine)."""
+
+  def __init__(self, renderer, obs_slots: int = 8, objects: bool = True, frames: bool = False):
+    self.r, self.obs_slots, self.objects, self.frames = renderer, obs_slots, objects, frames
+
+  def like(self):
+    return images_like(self.obs_slots, self.objects, self.frames, (128, 256))
+
+  def __call__(self, episode, pos, quat, es=None):
+    from mujoco import mjx
+    from models.obj_encoder import extract_objects_jax
+    from models.vima import Images
+    from vimajax import render as rd
+    from vimajax.layout import MAX_OBJECTS, SEG_FIRST_OBJECT
+    w, rc = self.r.world, self.r.rc.pytree()
+    mx = w.mx.replace(**rd.mode_fields(w, w.env_fields(es.layout, es.held_rel), "obs"))
+    d = mjx.refit_bvh(mx, es.data, rc)
+    rgb, _, seg, _ = mjx.render_with_segmentation(mx, d, rc)
+    ids = jnp.arange(self.obs_slots) + SEG_FIRST_OBJECT
+    ids = jnp.where(jnp.arange(self.obs_slots) < MAX_OBJECTS, ids, -1)
+    crops, boxes, masks, frames = [], [], [], []
+    for cam in rd.CAMERAS:
+      k = self.r._cam_index[cam]
+      img = jnp.round(mjx.get_rgb(rc, k, rgb) * 255.0).astype(jnp.uint8)
+      sid = mjx.get_segmentation(rc, k, seg)
+      sg = self.r._lut[jnp.where(sid < 0, -1, sid)]
+      chw = jnp.moveaxis(img, -1, 0)
+      c, b, m = extract_objects_jax(chw, sg, ids)
+      crops.append(c), boxes.append(b), masks.append(m), frames.append(chw)
+    st = lambda x: jnp.stack(x)
+    return Images(crops=st(crops) if self.objects else None, bbox=st(boxes) if self.objects else None,
+                  obj_mask=st(masks) if self.objects else None,
+                  rgb=st(frames) if self.frames else None)
+
+
+def build_prompts(episodes, taskset, tokenizer, observer: CpuObserver, *, max_items: int,
+                  prompt_slots: int, transform=None, keys=None):
+  """Host: a batch of episodes -> PromptObs [B] (numpy), rendered with `observer`'s CPU renderer.
+
+  The prompt string comes from the task (`taskset.prompt`), optionally passed through
+  `transform(text, key) -> text` (robustness variants), tokenised with `tokenizer`
+  (models.language.PromptTokenizer) into the model's item layout; each placeholder p of the
+  episode's PromptSpec is rendered in its mode (object / scene) and cut into `prompt_slots`
+  objects per view. Placeholders keep their PromptSpec index p (P = MAX_PLACEHOLDERS images).
+  """
+  from models.vima import Images, make_prompt_layout
+  from vimajax.tasks import prompts as pr
+  host = jax.tree.map(np.asarray, jax.device_get(episodes))
+  b = host.task_id.shape[0]
+  rows, imgs = [], []
+  for i in range(b):
+    ep = jax.tree.map(lambda x: x[i], host)
+    text = taskset.prompt(ep)
+    if transform is not None:
+      text = transform(text, None if keys is None else keys[i])
+    names = {pr.PLACEHOLDER_NAMES[n]: p for p, n in enumerate(ep.prompt.names) if n >= 0}
+    items = tokenizer.tokenize_prompt(text, list(names))
+    rows.append(make_prompt_layout(items, max_items, names))
+    per = []
+    for p in range(ep.prompt.names.shape[0]):
+      kind = int(ep.prompt.kind[p])
+      if ep.prompt.names[p] < 0 or kind == pr.NONE:
+        per.append(None)
+        continue
+      lay = jax.tree.map(lambda x: x[p], ep.prompt.layout)
+      per.append(observer.host_images(lay, None, pr.KIND_NAMES[kind], prompt_slots))
+    full = next(x for x in per if x is not None)
+    per = [x if x is not None else {k: np.zeros_like(v) for k, v in full.items()} for x in per]
+    imgs.append({k: np.stack([x[k] for x in per]) for k in full})
+  st = lambda k: np.stack([im[k] for im in imgs]) if k in imgs[0] else None
+  return PromptObs(item_type=np.stack([r[0] for r in rows]), word=np.stack([r[1] for r in rows]),
+                   image=np.stack([r[2] for r in rows]),
+                   images=Images(crops=st("crops"), bbox=st("bbox"), obj_mask=st("obj_mask"),
+                                 rgb=st("rgb")))

@@ -23,7 +23,8 @@ Executors apply an `Action` to one env and expose object poses:
 * `PhysicsExecutor`: `vimajax.primitives.pick_place` / `push` in the MJX world; the task's
   constraint check runs on the settled poses only (the primitives do not expose the in-motion
   hook yet).
-Observers (what a learned policy sees) live in `vimajax.observe`-style classes below.
+Observers (what a learned policy sees: `observer(episode, pos, quat, exec_state) -> models.Images`)
+live in `vimajax.policy` (CpuObserver for CPU tests, WarpObserver for the GPU).
 """
 from __future__ import annotations
 
@@ -222,7 +223,7 @@ def rollout(taskset: TaskSet, policy: Policy, executor, episode: Episode, prompt
   def body(carry, k):
     es, ts, pc, done, succ, fail, steps = carry
     pos, quat = executor.poses(es)
-    images = observer(episode, pos, quat) if policy.needs_images else None
+    images = observer(episode, pos, quat, es) if policy.needs_images else None
     obs = Obs(pos, quat, ts, episode.layout.ee, steps, images)
     pc2, a = policy.act(pc, obs, k)
     a = base.clip_action(a)
