@@ -28,6 +28,7 @@ CAMERAS = ("front", "top")
 MODES = ("obs", "scene", "object")
 OBJECT_PROMPT_POS = (0.5, 0.0)  # spec 8.3: object at (0.5, 0) with yaw pi/2
 OBJECT_PROMPT_YAW = np.pi / 2
+_OBJ_GEOM = int(mujoco.mjtObj.mjOBJ_GEOM)  # a plain int: comparing to the enum is per-element Python
 
 
 class RenderError(ValueError):
@@ -120,7 +121,7 @@ class CpuRenderer:
       rgb = self._r.render().copy()
       self._r.enable_segmentation_rendering()
       raw = self._r.render()
-      ids = np.where(raw[..., 1] == mujoco.mjtObj.mjOBJ_GEOM, raw[..., 0], -1)
+      ids = np.where(raw[..., 1] == _OBJ_GEOM, raw[..., 0], -1)
       seg = self._seg_lut[ids]
       if mode == "object":
         rgb = _white_background(rgb, seg)

@@ -11,6 +11,8 @@ from __future__ import annotations
 import argparse
 import os
 
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; read when mujoco is imported
+
 import jax
 import jax.numpy as jnp
 import numpy as np
