@@ -16,6 +16,7 @@ Seeds (fixed, disjoint from training): episode e of (level, task), sampling atte
 (a different fold-in) and generation seed 0, so no evaluation key equals a training key. As in
 VIMA's evaluation wrapper, a failed sampling (Episode.ok False) is retried with the next attempt,
 up to MAX_ATTEMPTS; an episode never sampled counts as a failure and is reported ("unsampled").
+The rollout's own randomness (oracle pick points, sampling policies) uses attempt ROLLOUT_STREAM.
 """
 from __future__ import annotations
 
@@ -37,6 +38,7 @@ from vimajax.tasks import PARTITIONS, episode_key
 EVAL_LEVELS = ("L1", "L2", "L3", "L4")
 EVAL_SEED = 2023
 MAX_ATTEMPTS = 10
+ROLLOUT_STREAM = 1000  # the attempt index whose key drives the rollout (policy / oracle draws)
 EXECUTORS = ("kinematic", "physics")
 
 
@@ -109,7 +111,8 @@ def _sample_level(ts, sampler, names, per_task, num_envs, seed):
       put = idx[good]
       eps = jax.tree.map(lambda d, x: _set(d, put, x[:len(idx)][good]), eps, out)
       ok[put], attempt[put] = True, a
-  keys = np.stack([np.asarray(jax.random.key_data(eval_key(n, ts.level, e, 99, seed))) for n, e in jobs])
+  keys = np.stack([np.asarray(jax.random.key_data(eval_key(n, ts.level, e, ROLLOUT_STREAM, seed)))
+                   for n, e in jobs])
   return jobs, eps, keys, ok, attempt
 
 

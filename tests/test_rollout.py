@@ -58,7 +58,7 @@ def test_taskset_limits_and_errors(taskset):
   assert fm.limits.tolist() == [6]  # 4 at construction + 2 (VIMA reads it before reset)
   with pytest.raises(TaskError, match="valid tasks"):
     R.TaskSet(["stack_blocks"], "L1")
-  with pytest.raises(TaskError, match="not in the set"):
+  with pytest.raises(TaskError, match="not all in the set"):
     taskset.check_ids([taskset.task_id("rotate"), 3])
 
 
