@@ -17,8 +17,9 @@
               and the site x axis is the tool's "yaw" axis; at home the site frame is the identity.
 
   End effectors (children of wrist_3, frame = tool_tip orientation, origin at the flange):
-    suction   visual cup + collision sphere suction_tip (r 5 mm) centred on tool_tip, so its lowest
-              point is 5 mm below tool_tip when pointing down.
+    suction   visual cup + collision sphere suction_tip (r 12 mm, centre 7 mm above tool_tip), so its
+              lowest point is 5 mm below tool_tip when pointing down (VIMA: a 1 mm cylinder; a
+              bigger sphere keeps its centre out of a pressed object, where the normal would flip).
     spatula   blade box 0.05 wide (site y) x 0.005 thick (site x) x 0.11 tall, lower edge at
               tool_tip height; with tool yaw theta its face is perpendicular to (cos, sin)(theta).
   Both exist in every env; the world switches one off per env (e.g. per-env geom contype or
@@ -35,9 +36,10 @@
   data for the IK. This file needs <compiler angle="radian"/>, which it sets itself.
 
   Actuation: position actuators on the 6 joints; gravity compensation (gravcomp=1) on every arm
-  body, so the gains only have to track motion. Gains kp 4000 (joints 1-3) / 1000 (4-6), joint
-  armature 0.5 / 0.1 and damping 120 / 20 (joint damping is integrated implicitly by MuJoCo's
-  Euler and implicitfast integrators). Stable at dt 0.002-0.01.
+  body, so the gains only have to track motion. Gains kp 20000 (joints 1-3) / 10000 (4-6), joint
+  armature 1.0 / 0.5 and damping 300 / 100 (joint damping is integrated implicitly by MuJoCo's
+  Euler and implicitfast integrators). The wrists are this stiff because a held VIMA object has a
+  1 kg m^2 inertia. Stable at dt 0.002-0.01 (omega * dt <= 0.6 at 1/240 s).
 
   Masses (kg): base 4.0, shoulder 3.7, upper_arm 8.393, forearm 2.275, wrist_1 1.219,
   wrist_2 1.219, wrist_3 0.1879 (published UR5 values), centres of mass from UR's published
@@ -54,28 +56,28 @@
 
       <body name="shoulder" pos="0 0 0" gravcomp="1">
         <joint name="shoulder_pan" type="hinge" axis="0 0 1" limited="false"
-               range="-4.71238898 -1.57079633" armature="0.5" damping="120"/>
+               range="-4.71238898 -1.57079633" armature="1.0" damping="300"/>
         <inertial pos="0 -0.00193 0.063549" mass="3.7" diaginertia="0.010267 0.010267 0.00666"/>
         <geom name="shoulder_vis" type="capsule" fromto="0 0 0.05 0 0 0.12" size="0.06"
               contype="0" conaffinity="0" group="1" rgba="0.3 0.5 0.8 1"/>
 
         <body name="upper_arm" pos="0 0 0.089159" quat="0.70710678 0.70710678 0 0" gravcomp="1">
           <joint name="shoulder_lift" type="hinge" axis="0 0 1" limited="false"
-                 range="-2.3562 0" armature="0.5" damping="120"/>
+                 range="-2.3562 0" armature="1.0" damping="300"/>
           <inertial pos="-0.2125 0 0.11336" mass="8.393" diaginertia="0.015107 0.13389 0.13389"/>
           <geom name="upper_arm_vis" type="capsule" fromto="0 0 0.136 -0.425 0 0.136" size="0.05"
                 contype="0" conaffinity="0" group="1" rgba="0.7 0.7 0.7 1"/>
 
           <body name="forearm" pos="-0.425 0 0" gravcomp="1">
             <joint name="elbow" type="hinge" axis="0 0 1" limited="false"
-                   range="-6.28318531 6.28318531" armature="0.5" damping="120"/>
+                   range="-6.28318531 6.28318531" armature="1.0" damping="300"/>
             <inertial pos="-0.24225 0 0.0265" mass="2.275" diaginertia="0.004095 0.031217 0.031217"/>
             <geom name="forearm_vis" type="capsule" fromto="0 0 0.016 -0.39225 0 0.016" size="0.04"
                   contype="0" conaffinity="0" group="1" rgba="0.7 0.7 0.7 1"/>
 
             <body name="wrist_1" pos="-0.39225 0 0" gravcomp="1">
               <joint name="wrist_1" type="hinge" axis="0 0 1" limited="false"
-                     range="-6.28318531 6.28318531" armature="0.1" damping="20"/>
+                     range="-6.28318531 6.28318531" armature="0.5" damping="100"/>
               <inertial pos="0 -0.01634 0.10735" mass="1.219"
                         diaginertia="0.0025599 0.0025599 0.0021942"/>
               <geom name="wrist_1_vis" type="capsule" fromto="0 0 0.06 0 0 0.14" size="0.04"
@@ -83,7 +85,7 @@
 
               <body name="wrist_2" pos="0 0 0.10915" quat="0.70710678 0.70710678 0 0" gravcomp="1">
                 <joint name="wrist_2" type="hinge" axis="0 0 1" limited="false"
-                       range="-6.28318531 6.28318531" armature="0.1" damping="20"/>
+                       range="-6.28318531 6.28318531" armature="0.5" damping="100"/>
                 <inertial pos="0 0.01634 0.09285" mass="1.219"
                           diaginertia="0.0025599 0.0025599 0.0021942"/>
                 <geom name="wrist_2_vis" type="capsule" fromto="0 0 0.04 0 0 0.11" size="0.04"
@@ -92,7 +94,7 @@
                 <body name="wrist_3" pos="0 0 0.09465" quat="0.70710678 -0.70710678 0 0"
                       gravcomp="1">
                   <joint name="wrist_3" type="hinge" axis="0 0 1" limited="false"
-                         range="-6.28318531 6.28318531" armature="0.1" damping="20"/>
+                         range="-6.28318531 6.28318531" armature="0.5" damping="100"/>
                   <inertial pos="0 0 0.081141" mass="0.1879"
                             diaginertia="8.4696e-05 8.4696e-05 0.00013212"/>
                   <geom name="wrist_3_vis" type="capsule" fromto="0 0 0.05 0 0 0.075" size="0.0375"
@@ -107,9 +109,9 @@
                     <inertial pos="0 0 -0.05" mass="0.1" diaginertia="1e-4 1e-4 2e-5"/>
                     <geom name="suction_base_vis" type="capsule" fromto="0 0 -0.01 0 0 -0.06"
                           size="0.02" contype="0" conaffinity="0" group="1" rgba="0.2 0.2 0.2 1"/>
-                    <geom name="suction_cup_vis" type="capsule" fromto="0 0 -0.06 0 0 -0.108"
+                    <geom name="suction_cup_vis" type="capsule" fromto="0 0 -0.06 0 0 -0.1"
                           size="0.006" contype="0" conaffinity="0" group="1" rgba="0.2 0.2 0.2 1"/>
-                    <geom name="suction_tip" type="sphere" pos="0 0 -0.12" size="0.005"
+                    <geom name="suction_tip" type="sphere" pos="0 0 -0.113" size="0.012"
                           contype="2" conaffinity="2" condim="3" rgba="0.9 0.3 0.2 1"/>
                   </body>
 
@@ -133,11 +135,11 @@
   </worldbody>
 
   <actuator>
-    <position name="shoulder_pan" joint="shoulder_pan" kp="4000"/>
-    <position name="shoulder_lift" joint="shoulder_lift" kp="4000"/>
-    <position name="elbow" joint="elbow" kp="4000"/>
-    <position name="wrist_1" joint="wrist_1" kp="1000"/>
-    <position name="wrist_2" joint="wrist_2" kp="1000"/>
-    <position name="wrist_3" joint="wrist_3" kp="1000"/>
+    <position name="shoulder_pan" joint="shoulder_pan" kp="20000"/>
+    <position name="shoulder_lift" joint="shoulder_lift" kp="20000"/>
+    <position name="elbow" joint="elbow" kp="20000"/>
+    <position name="wrist_1" joint="wrist_1" kp="10000"/>
+    <position name="wrist_2" joint="wrist_2" kp="10000"/>
+    <position name="wrist_3" joint="wrist_3" kp="10000"/>
   </actuator>
 </mujoco>
