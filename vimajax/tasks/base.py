@@ -167,7 +167,7 @@ def rot2(yaw, v) -> jnp.ndarray:
 
 
 def ref_xy(obj_type, pos, yaw) -> jnp.ndarray:
-  """VIMA reference point (URDF origin) xy of objects: type [...], pos [..., 3], yaw [...] -> [..., 2]."""
+  """VIMA reference point (URDF origin) xy: type [...], pos [..., 3], yaw [...] -> [..., 2]."""
   return pos[..., :2] + rot2(yaw, jnp.asarray(ORIGIN)[obj_type][..., :2])
 
 
@@ -245,7 +245,7 @@ class Goals:
 
 @struct.dataclass
 class PromptSpec:
-  """The prompt as integer-coded choices plus one Layout per image placeholder (vimajax.tasks.prompts)."""
+  """The prompt as integer-coded choices plus one Layout per image placeholder (see prompts.py)."""
 
   words: jnp.ndarray  # int32 [NUM_WORDS] text choices, meaning per task (-1 unused)
   names: jnp.ndarray  # int32 [P] index into prompts.PLACEHOLDER_NAMES, -1 = empty slot

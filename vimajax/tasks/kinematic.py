@@ -59,8 +59,9 @@ def rollout(task, key, episode: base.Episode, max_steps: int, include_oracle_goa
     npos, nquat = apply_action(episode, pos, quat, a)
     nstate, s, f = task.evaluate(episode, state, npos, nquat, include_oracle_goals)
     keep = lambda old, new: jax.tree.map(lambda o, n: jnp.where(done, o, n), old, new)
+    steps = steps + (~done).astype(jnp.int32)
     return (keep(pos, npos), keep(quat, nquat), keep(state, nstate), done | s | f,
-            jnp.where(done, succ, s), jnp.where(done, fail, f), steps + (~done).astype(jnp.int32)), None
+            jnp.where(done, succ, s), jnp.where(done, fail, f), steps), None
 
   init = (pos, quat, state, jnp.asarray(False), jnp.asarray(False), jnp.asarray(False),
           jnp.zeros((), jnp.int32))

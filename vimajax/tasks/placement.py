@@ -174,14 +174,15 @@ def put(scene: Scene, slot: int, obj_type, sampled, texture, fixed, xy, yaw, *, 
   zz = size[2] / 2 if z is None else z
   pos = jnp.concatenate([jnp.asarray(xy, jnp.float32)[:2], jnp.reshape(zz, (1,))])
   return scene.replace(
-      obj_type=scene.obj_type.at[slot].set(obj_type), sample_size=scene.sample_size.at[slot].set(ssize),
+      obj_type=scene.obj_type.at[slot].set(obj_type),
+      sample_size=scene.sample_size.at[slot].set(ssize),
       size=scene.size.at[slot].set(size), texture=scene.texture.at[slot].set(texture),
       pos=scene.pos.at[slot].set(pos), yaw=scene.yaw.at[slot].set(yaw),
       fixed=scene.fixed.at[slot].set(fixed), active=scene.active.at[slot].set(active))
 
 
-def place(rs: base.Stream, scene: Scene, slot: int, obj_type, sampled, texture, fixed, *, scaling=1.0,
-          active=True, candidate_ok: Optional[Callable] = None) -> Scene:
+def place(rs: base.Stream, scene: Scene, slot: int, obj_type, sampled, texture, fixed, *,
+          scaling=1.0, active=True, candidate_ok: Optional[Callable] = None) -> Scene:
   """Put an object at a random free pose; `ok` turns False when no pose passes (if active)."""
   ssize = jnp.asarray(sampled, jnp.float32) * jnp.broadcast_to(
       jnp.asarray(scaling, jnp.float32), (3,))
@@ -191,7 +192,8 @@ def place(rs: base.Stream, scene: Scene, slot: int, obj_type, sampled, texture, 
   return scene.replace(ok=scene.ok & (ok | ~jnp.asarray(active)))
 
 
-def move(rs: base.Stream, scene: Scene, slot: int, candidate_ok: Optional[Callable] = None) -> Scene:
+def move(rs: base.Stream, scene: Scene, slot: int,
+         candidate_ok: Optional[Callable] = None) -> Scene:
   """Move an existing object to a random free pose; the occupancy still shows it where it is."""
   xy, yaw, ok = sample_free(rs, scene, jnp.maximum(jnp.linalg.norm(scene.sample_size[slot, :2]),
                                                    jnp.linalg.norm(scene.size[slot, :2])),

@@ -41,7 +41,8 @@ def sample(key, cfg: Config) -> base.Episode:
   drag, dtex = base.ids(cfg.possible_dragged_obj), base.tex_ids(cfg.possible_dragged_obj_texture)
   angles = np.asarray(cfg.possible_angles_of_rotation, np.float32)
   if np.any(angles <= base.ROT_EPS):
-    raise base.TaskError(f"every rotation angle must exceed 15°, got {cfg.possible_angles_of_rotation}")
+    raise base.TaskError(
+        f"every rotation angle must exceed 15°, got {cfg.possible_angles_of_rotation}")
   if cfg.num_distractors_obj not in (0, 1):
     raise base.TaskError(f"num_distractors_obj must be 0 or 1, got {cfg.num_distractors_obj}")
   rs = base.Stream(key)
