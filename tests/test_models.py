@@ -44,11 +44,33 @@ class TinyLM(nn.Module):
     return self.ln(x + self.attn(x, x, mask=mask[:, None, None, :], deterministic=deterministic))
 
 
+pytestmark = pytest.mark.timeout(900)  # jaxlib 0.10.2 on the CPU can hang (stack-probe notes)
 SMALL = dict(vit_width=32, vit_layers=1, vit_heads=2, vit_output_dim=32, bbox_hidden=16,
              max_prompt_len=24, embed_dim=64, xattn_heads=2, sattn_heads=2, n_layers=2,
              action_hidden=16, head_hidden=16, frame_hw=(32, 64), perceiver_blocks=2,
-             perceiver_self_per_block=2)
+             perceiver_self_per_block=1)
 B, T, N, NP, P, ITEMS = 2, 4, 2, 1, 2, 8
+
+
+def fast_init(model, *args, seed=0):
+  """Random params with the model's tree (from jax.eval_shape), filled on the host.
+
+  Compiling `model.init` costs minutes on the shared 2-core CPU; the invariance tests need some
+  well-scaled random weights, not the exact §6.8 distributions (those are built by `init`, which
+  test_param_counts traces and benchmarks/model.py runs).
+  """
+  shapes = jax.eval_shape(model.init, jax.random.key(0), *args)
+  rng = np.random.default_rng(seed)
+
+  def fill(path, s):
+    name = str(path[-1])
+    if "scale" in name:
+      return jnp.asarray(1 + 0.1 * rng.normal(size=s.shape), s.dtype)
+    if "bias" in name or len(s.shape) < 2:
+      return jnp.asarray(0.05 * rng.normal(size=s.shape), s.dtype)
+    return jnp.asarray(rng.normal(size=s.shape) / np.sqrt(np.prod(s.shape[:-1])), s.dtype)
+
+  return jax.tree_util.tree_map_with_path(fill, shapes)
 
 
 def make_batch(seed=0, n_obj=N, n_prompt_obj=NP, extra_items=0, frames=False):
@@ -319,8 +341,7 @@ def vima():
   cfg = sizes.get_config("vima", "2M", **SMALL)
   model = VIMAPolicy(cfg, TinyLM())
   batch = make_batch()
-  params = jax.jit(model.init)(jax.random.key(0), batch)
-  return model, params, batch, jax.jit(model.apply)
+  return model, fast_init(model, batch), batch, jax.jit(model.apply)
 
 
 def test_causality(vima):
@@ -375,10 +396,10 @@ def test_kv_cache_matches_full_forward(vima):
 # ----------------------------------------------------------------------------- baselines
 @pytest.mark.parametrize("name", ["gato", "flamingo", "gpt", "object_perceiver", "gpt_decoder"])
 def test_baseline_forward_backward(name):
-  cfg = sizes.get_config(name, "2M", **SMALL)
+  cfg = sizes.get_config(name, "2M", **dict(SMALL, n_layers=1, perceiver_blocks=1))
   model = baselines.make_model(cfg, TinyLM())
   batch = make_batch(frames=True)
-  params = jax.jit(model.init)(jax.random.key(0), batch)
+  params = fast_init(model, batch)
 
   def loss(p):
     logits = model.apply(p, batch, False, rngs={"dropout": jax.random.key(1)})
