@@ -353,3 +353,20 @@ def test_episode_keys_are_data():
   others = [partitions.episode_key("rotate", "L2", 8), partitions.episode_key("rotate", "L1", 7),
             partitions.episode_key("twist", "L2", 7)]
   assert all(not np.array_equal(np.asarray(k), np.asarray(o)) for o in others)
+
+
+def test_mixed_task_dispatch():
+  """evaluate_any picks each env's own rule: Policy F (task 01) vs Policy A (task 03)."""
+  goals = [(1, TARGET, 0.0, 0.0, False), (2, (0.5, -0.1), 0.0, 0.0, False)]
+  eps = [_episode(goals), _episode(goals)]
+  eps[1] = eps[1].replace(task_id=jnp.asarray(tasks.ALL_TASKS.index("rotate"), jnp.int32))
+  ep = jax.tree.map(lambda *x: jnp.stack(x), *eps)
+  pos, quat = jax.vmap(lambda e: _poses(e, s2=(0.5, -0.1, 0.0)))(ep)
+  st = jax.vmap(tasks.init_state_any)(ep)
+  st, succ, fail = jax.jit(jax.vmap(tasks.evaluate_any, (0, 0, 0, 0, None)))(ep, st, pos, quat,
+                                                                               False)
+  assert np.asarray(st.remaining[:, :2]).tolist() == [[True, True], [True, False]]
+  assert not np.asarray(fail).any()
+  a = jax.eval_shape(jax.vmap(tasks.oracle_any), jax.random.split(jax.random.PRNGKey(0), 2), ep,
+                     st, pos, quat)  # traces every task's oracle; compiling them is not needed here
+  assert a.pose1_position.shape == (2, 2) and a.pose1_rotation.shape == (2, 4)

@@ -13,6 +13,8 @@ paper order (`Episode.task_id` indexes it). A task module `vimajax/tasks/<name>.
   prompt(episode) -> str       host side, one numpy episode
 
 Modules are found by name: adding `vimajax/tasks/<name>.py` for a name of ALL_TASKS registers it.
+Every task shares the pytree types of `base`, so `evaluate_any` / `oracle_any` / `init_state_any`
+dispatch per env on `Episode.task_id` and one compiled rollout serves a mixed-task batch.
 """
 from __future__ import annotations
 
@@ -21,6 +23,10 @@ import importlib
 from types import ModuleType
 from typing import Callable
 
+import jax
+import jax.numpy as jnp
+
+from vimajax.tasks import base
 from vimajax.tasks.base import (Action, Episode, Goals, PromptSpec, TaskError, TaskState,
                                 TASK_NAMES, clip_action, MAX_GOALS)
 
@@ -68,8 +74,43 @@ def get_task(name: str) -> Task:
   return TASKS[name]
 
 
+def _unimplemented(fn_name: str):
+  """Branch for a task without a module: a mixed batch holding it fails loudly (failure = True)."""
+  if fn_name == "evaluate":
+    return lambda ep, st, pos, quat, inc: (st, jnp.asarray(False), jnp.asarray(True))
+  if fn_name == "oracle":
+    return lambda key, ep, st, pos, quat: base.place_action(
+        pos[0, :2], pos[0, :2], 0.0, pos[0, :2], 0.0)
+  return base.init_state
+
+
+def _switch(fn_name: str, task_id, *args):
+  branches = [getattr(TASKS[n], fn_name) if n in TASKS else _unimplemented(fn_name)
+              for n in ALL_TASKS]
+  return jax.lax.switch(task_id, branches, *args)
+
+
+def init_state_any(episode: Episode) -> TaskState:
+  """`init_state` of each env's own task (dispatch on `episode.task_id`)."""
+  return _switch("init_state", episode.task_id, episode)
+
+
+def evaluate_any(episode: Episode, state: TaskState, obj_pos, obj_quat, include_oracle_goals):
+  """`evaluate` of each env's own task, for mixed-task batches (one compiled rollout serves them).
+
+  Under vmap `lax.switch` runs every branch and selects, so every task's evaluate is in the program;
+  an env whose task has no module yet reports failure."""
+  return _switch("evaluate", episode.task_id, episode, state, obj_pos, obj_quat,
+                 jnp.asarray(include_oracle_goals))
+
+
+def oracle_any(key, episode: Episode, state: TaskState, obj_pos, obj_quat) -> Action:
+  """`oracle` of each env's own task (dispatch on `episode.task_id`)."""
+  return _switch("oracle", episode.task_id, key, episode, state, obj_pos, obj_quat)
+
+
 from vimajax.tasks.partitions import LEVELS, PARTITIONS, episode_key, task_config  # noqa: E402
 
 __all__ = ["ALL_TASKS", "TASKS", "Task", "get_task", "Episode", "Goals", "PromptSpec",
            "TaskState", "Action", "clip_action", "TaskError", "MAX_GOALS", "LEVELS", "PARTITIONS",
-           "episode_key", "task_config"]
+           "episode_key", "task_config", "init_state_any", "evaluate_any", "oracle_any"]
