@@ -278,3 +278,31 @@ def test_resume_matches_uninterrupted(dataset, tmp_path):
   moved = max(float(np.abs(np.asarray(x) - np.asarray(y)).max())
               for x, y in zip(a, jax.tree.leaves(part["state"].params)))
   assert moved > 0  # the last two steps did change the parameters
+
+
+def test_distributed_initialize_on_one_host():
+  """config.distributed.enabled on one host: jax.distributed.initialize with 1 process, then a
+  sharded computation over the mesh (in a subprocess: initialize is once per process)."""
+  import socket
+  import subprocess
+  import sys
+  with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+  code = f"""
+import jax, jax.numpy as jnp, numpy as np
+from train.configs import base, small
+from train import train_lib
+c = base.override(small.get_config(), {{"distributed.enabled": True,
+    "distributed.coordinator_address": "127.0.0.1:{port}", "distributed.num_processes": 1,
+    "distributed.process_id": 0}})
+train_lib.init_distributed(c)
+assert jax.distributed.is_initialized() and jax.process_count() == 1
+from jax.sharding import NamedSharding, PartitionSpec as P
+mesh = train_lib.make_mesh()
+x = train_lib.to_global({{"a": np.arange(8.0)}}, NamedSharding(mesh, P("data")))
+print("OK", float(jax.jit(lambda t: t["a"].sum())(x)))
+"""
+  out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=240,
+                       env={**__import__("os").environ, "JAX_PLATFORMS": "cpu"})
+  assert out.returncode == 0 and "OK 28.0" in out.stdout, out.stderr[-2000:]

@@ -142,6 +142,10 @@ def train_and_evaluate(config, workdir: str | Path, log=print) -> dict:
   """Trains config.num_train_steps steps in `workdir` (resuming from its latest checkpoint);
   returns a summary dict (also written to <workdir>/summary.json)."""
   init_distributed(config)
+  if jax.default_backend() == "cpu":
+    # jaxlib 0.10 CPU: queued async executions sometimes never finish (shared/notes/stack-probe.md,
+    # seen here too: every XLA worker idle in block_until_ready); run CPU steps synchronously.
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
   workdir = Path(workdir)
   lead = jax.process_index() == 0
   root = resolve_dataset(config, log)
