@@ -173,13 +173,13 @@ class WarpRenderer:
     _check_mode(mode)
     w, rc = self.world, self.rc.pytree()
 
-    def model(s):
-      f = mode_fields(w, w.env_fields(s.layout, s.held_rel), mode)
-      return w.mx.replace(**f)
+    def one(s):  # per env, so only the swapped-in fields are batched (not meshes/textures)
+      mx = w.mx.replace(**mode_fields(w, w.env_fields(s.layout, s.held_rel), mode))
+      d = mjx.refit_bvh(mx, s.data, rc)
+      rgb, _, seg, _ = mjx.render_with_segmentation(mx, d, rc)
+      return rgb, seg
 
-    mxb = jax.vmap(model)(states)
-    d = jax.vmap(mjx.refit_bvh, in_axes=(0, 0, None))(mxb, states.data, rc)
-    rgb, _, seg, _ = jax.vmap(mjx.render_with_segmentation, in_axes=(0, 0, None))(mxb, d, rc)
+    rgb, seg = jax.vmap(one)(states)
     out = {"rgb": {}, "segm": {}}
     for cam in CAMERAS:
       k = self._cam_index[cam]

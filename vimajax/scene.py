@@ -152,6 +152,7 @@ def _add_slot(spec, i, nvar, mesh_names, park):
   body.add_freejoint(name=f"obj{i}_joint")
   # Inertia is a diagonal 1 kg m^2 for every object, as VIMA-Bench's URDFs (spec 3.3).
   body.mass, body.inertia, body.explicitinertial = 0.1, [1.0, 1.0, 1.0], True
+  body.ipos, body.iquat = [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]  # MjSpec default is not 0
   names = []
   for k in range(MAX_BOXES):
     p = park(i, k, 0)

@@ -40,8 +40,8 @@ class WorldConfig:
   max_geom_pairs: int = 48  # MJX-JAX: pairs kept per collider group (nearest by bound sphere)
   touch_dist: float = 0.0  # a contact with dist < touch_dist counts as touching
   num_envs: int = 1  # warp only: worlds per batch (render context and contact buffers)
-  naconmax_per_env: int = 96  # warp only
-  njmax_per_env: int = 512  # warp only
+  naconmax_per_env: int = 160  # warp only: contact buffer = this x num_envs
+  njmax_per_env: int = 768  # warp only: constraint rows per world
 
 
 @struct.dataclass
@@ -95,7 +95,8 @@ class World:
     f32 = lambda x: jnp.asarray(x, jnp.float32)
     self._geom_pos0, self._geom_quat0 = f32(m.geom_pos), f32(m.geom_quat)
     self._geom_size0, self._geom_rgba0 = f32(m.geom_size), f32(m.geom_rgba)
-    self._geom_rbound0, self._geom_aabb0 = f32(m.geom_rbound), f32(m.geom_aabb)
+    self._geom_rbound0 = f32(m.geom_rbound)
+    self._geom_aabb0 = f32(np.asarray(m.geom_aabb).reshape(m.ngeom, 6))  # (centre, half size)
     self._geom_friction0, self._geom_matid0 = f32(m.geom_friction), jnp.asarray(m.geom_matid)
     self._body_mass0, self._eq_data0 = f32(m.body_mass), f32(m.eq_data)
     self._park = f32(ix.park_pos)
@@ -174,8 +175,11 @@ class World:
     if ix.has_arm and held_rel is not None:  # weld: anchor1 0, anchor2 = slot pos in suction frame
       row = jnp.concatenate([jnp.zeros(3), held_rel[:3], held_rel[3:], jnp.ones(1)])
       eq = eq.at[ix.weld_eq, :11].set(jnp.broadcast_to(row, (S, 11)))
-    return dict(geom_pos=pos, geom_quat=quat, geom_size=size, geom_rbound=rbound, geom_aabb=aabb,
-                geom_friction=fric, geom_rgba=rgba, geom_matid=matid, body_mass=mass, eq_data=eq)
+    out = dict(geom_pos=pos, geom_quat=quat, geom_size=size, geom_rbound=rbound, geom_aabb=aabb,
+               geom_friction=fric, geom_rgba=rgba, geom_matid=matid, body_mass=mass, eq_data=eq)
+    # MJX-Warp stores some fields in its own layout (geom_aabb as [ngeom, 2, 3]): match it.
+    return {k: v.reshape(np.shape(getattr(self.mx, k))).astype(getattr(self.mx, k).dtype)
+            for k, v in out.items()}
 
   def model(self, state_or_layout) -> mjx.Model:
     """The shared mjx.Model with this env's fields swapped in."""
@@ -235,6 +239,24 @@ class World:
 
     d, _ = jax.lax.scan(one, d, None, length=nstep)
     return state.replace(data=d)
+
+  def settle(self, state: WorldState, max_steps: int = 1000, tol: float = 5e-3,
+             chunk: int = 10) -> tuple[WorldState, jnp.ndarray]:
+    """Steps (arm ctrl unchanged) until every movable object is slower than `tol` m/s, in chunks
+    of `chunk` steps, at most `max_steps` (spec 1.6 settle). Returns (state, steps taken)."""
+    def cond(c):
+      s, n = c
+      return (n < max_steps) & (self.max_object_speed(s) >= tol)
+
+    def body(c):
+      s, n = c
+      return self.step(s, None, chunk), n + chunk
+
+    return jax.lax.while_loop(cond, body, (state, jnp.asarray(0, jnp.int32)))
+
+  def arm_qpos(self, state: WorldState) -> jnp.ndarray:
+    """float [6]: the UR5 joint angles (shoulder_pan ... wrist_3)."""
+    return state.data.qpos[self.ix.arm_qpos]
 
   # ---------------------------------------------------------------------------- suction hook
   def attach(self, state: WorldState, slot: jnp.ndarray) -> WorldState:
