@@ -103,12 +103,21 @@ def _tiny_agent():
   return models.make_model(cfg, lm)
 
 
-def test_random_agent_end_to_end():
+def _random_params(model, example, seed=0):
+  """Random weights of the model's parameter shapes (eval_shape: no init compile), N(0, 0.05)."""
+  shapes = jax.eval_shape(lambda: model.init({"params": jax.random.PRNGKey(0),
+                                              "dropout": jax.random.PRNGKey(1)}, example,
+                                             deterministic=True)["params"])
+  rng = np.random.default_rng(seed)
+  return jax.tree.map(lambda s: jnp.asarray(0.05 * rng.standard_normal(s.shape), s.dtype), shapes)
+
+
+def test_random_agent_end_to_end(taskset, sampler):
   import models
   from train.input_pipeline import tokenizer_for
   from vimajax.world import World, WorldConfig
-  ts = R.TaskSet(["visual_manipulation", "rotate"], "L1")
-  eps, keys = _episodes(ts, R.make_sampler(ts), ["visual_manipulation", "rotate"], offset=20)
+  ts = taskset
+  eps, keys = _episodes(ts, sampler, ["visual_manipulation", "rotate"], offset=20)
   obs = P.CpuObserver(World(WorldConfig()), obs_slots=9)
   try:
     prompts = P.build_prompts(eps, ts, tokenizer_for("minilm"), obs, max_items=32, prompt_slots=8)
@@ -123,8 +132,7 @@ def test_random_agent_end_to_end():
                              jax.tree.map(lambda x: x[:1], prompts.images)),
         obs=jax.tree.map(lambda x: x[None, None], like), ee=jnp.zeros((1, 1), jnp.int32),
         actions=jnp.zeros((1, 1, 12), jnp.int32), step_mask=jnp.ones((1, 1), bool))
-    params = model.init({"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1)},
-                        example, deterministic=True)["params"]
+    params = _random_params(model, example)
     agent = P.model_policy(model, params, like, ts.max_steps)
     run = R.make_rollout(ts, agent, R.KinematicExecutor(), observer=obs)
     rec = jax.device_get(run(eps, prompts, keys))

@@ -136,6 +136,7 @@ def random_policy() -> Policy:
 # per view, slots in segmentation-id order (slot i -> id 3 + i), visible objects first.
 
 IMAGE_FIELDS = ("crops", "bbox", "obj_mask", "rgb")
+VIEWS = ("front", "top")  # models.obj_encoder.VIEWS order
 
 
 def images_like(obs_slots: int, objects: bool, frames: bool, hw=(128, 256)):
@@ -150,15 +151,15 @@ def images_like(obs_slots: int, objects: bool, frames: bool, hw=(128, 256)):
 
 
 def _views_to_images(out: dict, n_slots: int, objects: bool, frames: bool, ids) -> dict:
-  """Host: render dict {"rgb": {cam: HWC}, "segm": {cam: HW}} -> numpy Images fields [V, ...]."""
-  from models.obj_encoder import VIEWS, extract_objects
+  """Host: render dict {"rgb": {cam: HWC}, "segm": {cam: HW}} -> numpy Images fields [V, ...],
+  objects cut by the training data's rule (vimajax.data.objects.object_view)."""
+  from vimajax.data.objects import object_view
   res = {}
   if objects:
-    parts = [extract_objects(np.moveaxis(out["rgb"][v], -1, 0), out["segm"][v], ids, n_slots)
-             for v in VIEWS]
-    res["crops"] = np.stack([p[0] for p in parts])
-    res["bbox"] = np.stack([p[1] for p in parts]).astype(np.int32)
-    res["obj_mask"] = np.stack([p[2] for p in parts])
+    parts = [object_view(out["rgb"][v], out["segm"][v], np.asarray(ids), n_slots) for v in VIEWS]
+    res["crops"] = np.stack([np.moveaxis(p["crop"], -1, -3) for p in parts])
+    res["bbox"] = np.stack([p["bbox"] for p in parts]).astype(np.int32)
+    res["obj_mask"] = np.stack([p["mask"] for p in parts])
   if frames:
     res["rgb"] = np.stack([np.moveaxis(out["rgb"][v], -1, 0) for v in VIEWS])
   return res
@@ -236,7 +237,7 @@ class WarpObserver:
 
   def __call__(self, episode, pos, quat, es=None):
     from mujoco import mjx
-    from models.obj_encoder import extract_objects_jax
+    from vimajax.data.objects import object_view_jax
     from models.vima import Images
     from vimajax import render as rd
     from vimajax.layout import MAX_OBJECTS, SEG_FIRST_OBJECT
@@ -244,8 +245,7 @@ class WarpObserver:
     mx = w.mx.replace(**rd.mode_fields(w, w.env_fields(es.layout, es.held_rel), "obs"))
     d = mjx.refit_bvh(mx, es.data, rc)
     rgb, _, seg, _ = mjx.render_with_segmentation(mx, d, rc)
-    ids = jnp.arange(self.obs_slots) + SEG_FIRST_OBJECT
-    ids = jnp.where(jnp.arange(self.obs_slots) < MAX_OBJECTS, ids, -1)
+    ids = jnp.arange(MAX_OBJECTS) + SEG_FIRST_OBJECT
     crops, boxes, masks, frames = [], [], [], []
     for cam in rd.CAMERAS:
       k = self.r._cam_index[cam]
@@ -253,8 +253,9 @@ class WarpObserver:
       sid = mjx.get_segmentation(rc, k, seg)
       sg = self.r._lut[jnp.where(sid < 0, -1, sid)]
       chw = jnp.moveaxis(img, -1, 0)
-      c, b, m = extract_objects_jax(chw, sg, ids)
-      crops.append(c), boxes.append(b), masks.append(m), frames.append(chw)
+      v = object_view_jax(img, sg, ids, self.obs_slots)
+      crops.append(jnp.moveaxis(v["crop"], -1, -3)), boxes.append(v["bbox"].astype(jnp.int32))
+      masks.append(v["mask"]), frames.append(chw)
     st = lambda x: jnp.stack(x)
     return Images(crops=st(crops) if self.objects else None, bbox=st(boxes) if self.objects else None,
                   obj_mask=st(masks) if self.objects else None,
