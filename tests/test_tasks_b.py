@@ -155,6 +155,9 @@ def test_sampling_respects_pools(run):
       assert (x[1:3] == x[0]).all() and x[3] in dtex and x[3] != x[0]
     else:
       assert set(x[movable]) <= dtex
+    if name == "same_shape":  # targets share the container's profile, the distractor does not
+      prof = base.PROFILE[t]
+      assert (prof[1:3] == prof[0]).all() and prof[3] != prof[0] and x[3] not in x[1:3]
 
 
 def test_train_level_has_no_novel_objects(run):
@@ -165,6 +168,29 @@ def test_train_level_has_no_novel_objects(run):
   assert not novel & set(lay.obj_type[lay.active].tolist())
   novel_tex = set(enc.texture_ids(enc.NOVEL_TEXTURES))
   assert not novel_tex & set(lay.texture[lay.active].tolist())
+
+
+@pytest.mark.parametrize("name", ["same_shape", "pick_in_order_then_restore", "twist"])
+def test_l3_pools(name):
+  """L3 (novel objects): same_shape targets are shorter blocks (square-like containers) or rounds
+  (circle-like), pick_in_order_then_restore uses pallets only, twist the letter R only."""
+  task, cfg = tasks.get_task(name), tasks.task_config(name, "L3")
+  keys = jax.vmap(lambda i: partitions.episode_key(name, "L3", i))(jnp.arange(32))
+  lay = prompts.to_host(_jit(jax.vmap(lambda k: task.sample(k, cfg).layout), keys)(keys))
+  t = lay.obj_type
+  novel = set(enc.object_ids(enc.NOVEL_DRAGGED + enc.NOVEL_BASE))
+  if name == "same_shape":
+    sq = np.isin(t[:, 0], enc.object_ids(("pallet",)))
+    assert sq.any() and (~sq).any()
+    assert (t[sq, 1:3] == enc.object_index("shorter block")).all()
+    assert (t[~sq, 1:3] == enc.object_index("round")).all()
+    assert set(t[:, 3].tolist()) <= set(enc.object_ids(enc.SAME_SHAPE_NOVEL_DRAGGED))
+    assert (base.PROFILE[t[:, 3]] != base.PROFILE[t[:, 0]]).all()
+  elif name == "pick_in_order_then_restore":
+    assert (t[:, :6] == enc.object_index("pallet")).all()
+    assert set(t[:, 6].tolist()) <= novel
+  else:
+    assert (t[:, :3] == enc.object_index("letter R")).all()
 
 
 def _expected_prompt(name, e, cfg):
