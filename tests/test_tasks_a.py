@@ -90,7 +90,7 @@ def test_layouts_valid(run):
   host = prompts.to_host(lay)
   assert not _overlapping(host)[ok].any()
   moved = jax.tree.map(np.copy, host)
-  moved.pos[:, 1] = moved.pos[:, 0]
+  moved.pos[:, 1, :2] = _world_boxes(host)[0][:, 0]  # onto slot 0's first box (a frame's bar)
   both = host.active[:, 0] & host.active[:, 1]
   assert both.any() and _overlapping(moved)[both].all()
   # Goals point at real objects.

@@ -84,9 +84,20 @@ def _variants():
 
 DARK_OF, LIGHT_OF = _variants()  # [X] texture -> its dark / light variant
 
-# Top-down footprints: the "hull" collision boxes of vimajax.assets.shapes (what the physics
-# collides with), rows (pos xyz, quat wxyz, half-size xyz) at scaling 1; half-size 0 = unused.
-BOXES = _shapes.box_table("hull")  # [T, MAX_BOXES, 10]
+# Top-down footprints, rows (pos xyz, quat wxyz, half-size xyz) at scaling 1; half-size 0 = unused.
+# The "hull" collision boxes of vimajax.assets.shapes (what the physics collides with, so every
+# pick point grips), except the outline objects frame and square, whose visible bars ("parts")
+# are what VIMA's rendered occupancy mask shows (their inside stays free, as in §1.7).
+def _footprint_table() -> np.ndarray:
+  t = _shapes.box_table("hull")
+  parts = _shapes.box_table("parts")
+  for i, o in enumerate(enc.OBJECTS):
+    if o.kind in ("frame", "square"):
+      t[i] = parts[i]
+  return t
+
+
+BOXES = _footprint_table()  # [T, MAX_BOXES, 10]
 
 
 class Stream:
