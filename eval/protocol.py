@@ -102,7 +102,7 @@ def _sample_level(ts, sampler, names, per_task, num_envs, seed):
     for s in range(0, len(todo), num_envs):
       idx = todo[s:s + num_envs]
       pad = np.concatenate([idx, np.repeat(idx[-1:], num_envs - len(idx))])
-      keys = jnp.stack([eval_key(jobs[i][0], ts.level, jobs[i][1], a, seed) for i in pad])
+      keys = _keys([jobs[i] for i in pad], ts.level, a, seed)
       tids = jnp.asarray([ts.task_id(jobs[i][0]) for i in pad], jnp.int32)
       out = jax.device_get(sampler(keys, tids))
       if eps is None:
@@ -111,9 +111,18 @@ def _sample_level(ts, sampler, names, per_task, num_envs, seed):
       put = idx[good]
       eps = jax.tree.map(lambda d, x: _set(d, put, x[:len(idx)][good]), eps, out)
       ok[put], attempt[put] = True, a
-  keys = np.stack([np.asarray(jax.random.key_data(eval_key(n, ts.level, e, ROLLOUT_STREAM, seed)))
-                   for n, e in jobs])
+  keys = np.asarray(_keys(jobs, ts.level, ROLLOUT_STREAM, seed))
   return jobs, eps, keys, ok, attempt
+
+
+def _keys(jobs, level, attempt, seed):
+  """Raw keys uint32 [len(jobs), 2] of (task, episode) jobs (one vmapped fold_in per task)."""
+  out = np.zeros((len(jobs), 2), np.uint32)
+  for name in dict.fromkeys(j[0] for j in jobs):
+    sel = np.asarray([j[0] == name for j in jobs])
+    ep = jnp.asarray([j[1] for j in jobs if j[0] == name], jnp.int32)
+    out[sel] = np.asarray(jax.vmap(lambda e: eval_key(name, level, e, attempt, seed))(ep))
+  return jnp.asarray(out)
 
 
 def _set(dst, idx, val):
