@@ -458,3 +458,20 @@ def test_sweep_geometry_matches_spec(run):
   xy = lay.pos[:, 2:, :2][blocks]
   assert (xy[:, 0] >= 0.57).all() and (xy[:, 0] <= 0.75).all()  # the two birth corners
   assert (lay.ee == 1).all()
+
+
+def test_pending_goal_object_out_of_workspace_fails(run):
+  """§6.4 for every task: the first pending goal's object off the table fails (x > 0.75)."""
+  env = Env(run)
+  o = int(env.ep.goals.obj[0])
+  assert env.step() == (False, run["name"] in ("follow_motion", "follow_order"))
+  env = Env(run)
+  assert env.put(o, [0.7501, 0.0]).step() == (False, True)
+
+
+def test_neighbour_onto_distractor_fails(run):
+  _only(run, "manipulate_old_neighbor")
+  env = Env(run)
+  tgt, nb = int(env.ep.goals.obj[0]), int(env.ep.goals.obj[1])
+  other = [k for k in range(1, 6) if k not in (tgt, nb)][0]
+  assert env.put(tgt, env.pos[other, :2] + [0.05, 0]).step() == (False, True)
