@@ -247,8 +247,10 @@ class _Programs:
   @property
   def renderer(self):
     if self._renderer is None:
+      import atexit
       from vimajax.render import CpuRenderer
       self._renderer = CpuRenderer(self.world)
+      atexit.register(self._renderer.close)  # before EGL itself is torn down at exit
     return self._renderer
 
 

@@ -90,21 +90,25 @@ def prompt_panel(prompt: str, assets: dict, width: int, image_height: int = 48,
   """The prompt flowed into lines `width` px wide (text wraps at spaces; images inline, each
   `image_height` px high). uint8 [H, width, 3]."""
   f = font(size)
-  tokens = []  # ("text", word) / ("image", array)
+  tokens = []  # (kind, word or image, glued to the previous token)
   for kind, val in prompt_pieces(prompt, assets):
     if kind == "text":
-      tokens += [("text", w) for w in val.replace("\n", " ").split(" ") if w]
+      words = val.replace("\n", " ").split(" ")
+      glue = bool(tokens) and not val[:1].isspace()  # "{base_obj}." keeps its full stop close
+      tokens += [("text", w, glue and j == 0) for j, w in enumerate(words) if w]
     else:
       img = object_crop(assets[val]) if crop_objects else _hwc(assets[val]["rgb"]["front"])
       img = _resize_h(img, image_height)
       if img.shape[1] > width - 2 * margin:
         img = np.asarray(Image.fromarray(img).resize(
             (width - 2 * margin, max(1, image_height * (width - 2 * margin) // img.shape[1]))))
-      tokens.append(("image", img))
+      tokens.append(("image", img, False))
   space = int(f.getlength(" "))
   lines, line, x = [], [], margin
-  for kind, val in tokens:
+  for kind, val, glue in tokens:
     w = int(np.ceil(f.getlength(val))) if kind == "text" else val.shape[1]
+    if glue and line:
+      x -= space - 1
     if line and x + w > width - margin:
       lines.append(line)
       line, x = [], margin

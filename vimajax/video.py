@@ -14,8 +14,11 @@ shared rollout (`vimajax.rollout`) and replays its actions through the env.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; read when mujoco is imported
 
 import jax
 import numpy as np
@@ -81,7 +84,7 @@ def run_episode(env: E.Env, obs: dict, act, max_steps: int, scale: float = 1.0) 
   """Step `env` with `act(env, obs, t) -> action dict | None` (None stops) until done or
   `max_steps`. -> dict(frames [uint8 [H, W, 3]], steps, success, failure)."""
   panel = PI.prompt_panel(env.prompt, env.prompt_assets, width=2 * obs["rgb"]["top"].shape[-1])
-  name = env.task_name
+  name = f"{env.task_name} ({env.executor} executor)"
   frames = [_scale(compose_frame(obs, panel, f"{name} | reset"), scale)]
   info, t = {"success": False, "failure": False}, 0
   for t in range(1, max_steps + 1):
@@ -180,6 +183,22 @@ def record(task: str, level: str = "L1", seed: int = 0, policy: str = "oracle",
   return dict(path=str(path), frames=len(res["frames"]), steps=res["steps"],
               success=res["success"], failure=res["failure"], height=h, width=w,
               executor=env.executor, prompt=env.prompt)
+
+
+# One example task per paper category (vima-bench §0.2) for docs/videos/<category>.gif.
+CATEGORY_TASKS = {"simple_object_manipulation": "visual_manipulation",
+                  "visual_goal_reaching": "rearrange",
+                  "novel_concept_grounding": "novel_adj",
+                  "one_shot_video_imitation": "follow_order",
+                  "visual_constraint_satisfaction": "sweep_without_exceeding",
+                  "visual_reasoning": "manipulate_old_neighbor"}
+
+
+def record_categories(out_dir="docs/videos", level="L1", seed=0, executor="auto",
+                      scale=0.75, fps=1.0) -> list[dict]:
+  """`<out_dir>/<category>.gif` for every category of CATEGORY_TASKS (the README's examples)."""
+  return [record(t, level, seed, "oracle", str(Path(out_dir) / f"{c}.gif"), executor, scale, fps)
+          for c, t in CATEGORY_TASKS.items()]
 
 
 def main(argv=None) -> int:
