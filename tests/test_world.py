@@ -52,10 +52,11 @@ def fns(world):
 
 
 HETERO = (
-    _layout([("block", (0.4, -0.2), 0.02, 0.3), ("letter A", (0.6, 0.2), 0.0, 1.0),
+    # Objects well apart: the comparison is of falling and resting, not of chaotic collisions.
+    _layout([("block", (0.35, 0.1), 0.02, 0.3), ("letter A", (0.6, 0.2), 0.0, 1.0),
              ("bowl", (0.5, -0.3), 0.0, 0.0)]),
     _layout([("container", (0.45, 0.25), 0.0, 0.2), ("star", (0.6, -0.1), 0.015, 0.5),
-             ("L-shaped block", (0.35, -0.25), 0.005, 2.0), ("pan", (0.6, 0.3), 0.0, 0.0)],
+             ("L-shaped block", (0.35, -0.25), 0.005, 2.0), ("pan", (0.62, -0.35), 0.0, 0.0)],
             ee=L.SPATULA),
 )
 
@@ -108,7 +109,11 @@ def test_fixed_and_empty_slots_hold_their_pose(world, fns):
   # A resting movable object touches the ground, not the tool; speeds settle.
   c = np.asarray(fns["contacts"](s))
   assert c[0, 0, 2 + 1] and not c[0, 1, 2 + 1]  # env 0: letter A on the ground
-  assert np.asarray(fns["speed"](_run(world, s, s.data.ctrl, 60))).max() < 0.05
+  # settle (spec 1.6): steps until movable objects are slower than 5 mm/s.
+  falling = world.batch_step(s0, s0.data.ctrl, NSTEP)
+  assert np.asarray(fns["speed"](falling)).min() > 0.1  # dropped objects in both envs
+  settled, n = jax.jit(jax.vmap(lambda st: world.settle(st, max_steps=400)))(falling)
+  assert (np.asarray(n) < 400).all() and (np.asarray(fns["speed"](settled)) < 5e-3).all()
 
 
 def test_no_recompilation_across_layouts(world):

@@ -96,55 +96,16 @@ HOME_QPOS = np.pi * np.array([-1.0, -0.5, 0.5, -0.5, -0.5, 0.0])
 
 
 def _assets():
-  """(box_table [n,B,10], visual_mesh(name, h) -> (verts, faces, uv), texture_image(name, s))."""
-  try:
-    from vimajax.assets import shapes  # noqa: WPS433 (optional until the assets land)
-  except ImportError:
-    shapes = None
-  try:
-    from vimajax.assets import textures
-  except ImportError:
-    textures = None
-  if shapes is not None:
-    table = np.asarray(shapes.box_table(), np.float64)
-
-    def mesh(name, h):
-      tm = shapes.visual_mesh(name, h)
-      return np.asarray(tm.vertices), np.asarray(tm.faces), np.asarray(shapes.visual_uv(tm))
-  else:
-    table, mesh = _standin_shapes()
-  if textures is not None:
-    image = textures.texture_image
-  else:
-    image = _standin_texture_image
-  return table, mesh, image
-
-
-def _standin_shapes():
-  # TODO(world): delete once vimajax/assets/shapes.py lands.
-  n = len(E.OBJECTS)
-  table = np.zeros((n, MAX_BOXES, 10))
-  for t, o in enumerate(E.OBJECTS):
-    table[t, 0, 3] = 1.0
-    table[t, 0, 7:] = np.asarray(o.extent) / 2 + np.array([0, 0, 0.0005]) * (o.extent[2] < 1e-3)
+  """(box_table [n, B, 10], mesh(name, h) -> (verts, faces, uv), texture_image(name, size))."""
+  from vimajax.assets import shapes, textures
+  table = np.asarray(shapes.box_table(), np.float64)
+  if table.shape[1] != MAX_BOXES:
+    raise ValueError(f"shapes.box_table has {table.shape[1]} boxes per type, scene expects {MAX_BOXES}")
 
   def mesh(name, h):
-    import trimesh
-    o = E.get_object(name)
-    ext = np.maximum(np.array(o.extent) * [1, 1, h], 1e-3)
-    tm = trimesh.creation.box(extents=ext)
-    uv = (tm.vertices[:, :2] / ext[:2]) + 0.5
-    return np.asarray(tm.vertices), np.asarray(tm.faces), uv
-  return table, mesh
-
-
-def _standin_texture_image(name, size):
-  # TODO(world): delete once vimajax/assets/textures.py lands.
-  rng = np.random.default_rng(abs(hash(name)) % (2**32))
-  c = rng.integers(0, 255, (2, 3))
-  yy, xx = np.mgrid[:size, :size]
-  mask = ((xx // 8 + yy // 8) % 2).astype(bool)
-  return np.where(mask[..., None], c[0], c[1]).astype(np.uint8)
+    tm = shapes.visual_mesh(name, h)
+    return np.asarray(tm.vertices), np.asarray(tm.faces), np.asarray(shapes.visual_uv(tm))
+  return table, mesh, textures.texture_image
 
 
 def _add_slot(spec, i, nvar, mesh_names, park):
