@@ -260,6 +260,19 @@ MODELS = {"vima": VIMAPolicy, "gato": GatoPolicy, "flamingo": FlamingoPolicy, "g
 assert set(MODELS) == set(ALL_MODELS)
 
 
+def prompt_tokens_per_image(cfg: ModelConfig, prompt_objects_per_view: int) -> int:
+  """Raw prompt slots one image takes in `cfg.model` (for `models.vima.check_prompt_fits`)."""
+  if cfg.model in ("vima", "gpt_decoder"):
+    return 2 * prompt_objects_per_view
+  if cfg.model == "gato":
+    return 2 * (cfg.frame_hw[0] // cfg.frame_patch) * (cfg.frame_hw[1] // cfg.frame_patch)
+  if cfg.model == "gpt":
+    return 1
+  if cfg.model in ("flamingo", "object_perceiver"):
+    return cfg.perceiver_latents
+  raise ValueError(f"unknown model {cfg.model!r}; choose from {list(MODELS)}")
+
+
 def make_model(cfg: ModelConfig, lm: nn.Module) -> nn.Module:
   """The policy named by cfg.model, built around the language module `lm`."""
   if cfg.model not in MODELS:

@@ -126,6 +126,12 @@ def take_along(x, idx):
   return jnp.take_along_axis(x, idx[..., None], axis=1)
 
 
+def check_history(steps: int, q: int, limit: int):
+  """The released code's hard limit: steps * (Q + 1) raw history tokens <= 512 (§5.3)."""
+  if steps * (q + 1) > limit:
+    raise ValueError(f"{steps} steps x {q + 1} tokens = {steps * (q + 1)} > {limit} positions")
+
+
 def count_positions(mask, limit: int, offset=0):
   """Position ids = running count of valid tokens - 1 (masked slots repeat), clipped to [0, limit)."""
   return jnp.clip(offset + jnp.cumsum(mask.astype(jnp.int32), axis=-1) - 1, 0, limit - 1)
@@ -242,6 +248,7 @@ class VIMAPolicy(PolicyBase):
     p, pm = self.encode_prompt(batch.prompt, deterministic)
     tok, mask = self.obs_tokens(batch.obs, batch.ee)
     b, t, q, e = tok.shape
+    check_history(t, q, self.cfg.n_positions)
     a = self.action_encoder(act.undiscretize(batch.actions))
     x = jnp.concatenate([tok, a[:, :, None].astype(tok.dtype)], 2).reshape(b, t * (q + 1), e)
     m = jnp.concatenate([mask, jnp.ones((b, t, 1), bool)], 2).reshape(b, t * (q + 1))
@@ -252,6 +259,7 @@ class VIMAPolicy(PolicyBase):
     """Encodes the prompt once and allocates the KV cache for `max_steps` steps of Q + 1 tokens."""
     p, pm = self.encode_prompt(prompt, True)
     q = obs_like.obj_mask.shape[-2] * obs_like.obj_mask.shape[-1]
+    check_history(max_steps, q, self.cfg.n_positions)
     cache = self.controller.init_cache(p, pm, max_steps * (q + 1))
     return dict(cache=cache, count=jnp.zeros((p.shape[0],), jnp.int32),
                 t=jnp.zeros((), jnp.int32))

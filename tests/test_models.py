@@ -394,6 +394,7 @@ def test_kv_cache_matches_full_forward(vima):
 
 
 # ----------------------------------------------------------------------------- baselines
+@pytest.mark.slow  # 1.5-3 min of XLA compile each on the shared CPU (seconds once cached)
 @pytest.mark.parametrize("name", ["gato", "flamingo", "gpt", "object_perceiver", "gpt_decoder"])
 def test_baseline_forward_backward(name):
   cfg = sizes.get_config(name, "2M", **dict(SMALL, n_layers=1, perceiver_blocks=1))
@@ -410,3 +411,21 @@ def test_baseline_forward_backward(name):
   leaves = jax.tree.leaves(grads)
   assert all(bool(jnp.isfinite(g).all()) for g in leaves)
   assert sum(float(jnp.abs(g).sum()) for g in leaves) > 0
+
+
+def test_recompute_rollout_matches_forward():
+  cfg = sizes.get_config("gpt_decoder", "2M", **dict(SMALL, n_layers=1))
+  model = baselines.make_model(cfg, TinyLM())
+  batch = make_batch()
+  params = fast_init(model, batch)
+  full = jax.jit(model.apply)(params, batch)
+  first = jax.tree.map(lambda x: x[:, 0], batch.obs)
+  state = model.apply(params, batch.prompt, first, T, method="start")
+  step = jax.jit(lambda p, s, o, e, a: model.apply(p, s, o, e, a, method="step"))
+  prev = jnp.zeros((B, 12), jnp.int32)
+  for t in range(T):
+    logits, state = step(params, state, jax.tree.map(lambda x: x[:, t], batch.obs),
+                         batch.ee[:, t], prev)
+    prev = batch.actions[:, t]
+    for a, b in zip(full, logits):
+      np.testing.assert_allclose(np.asarray(a[:, t]), np.asarray(b), atol=1e-5)
