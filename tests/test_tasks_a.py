@@ -86,11 +86,11 @@ def test_layouts_valid(run):
   assert inside[act & ok[:, None]].all()
   np.testing.assert_allclose(np.asarray(lay.pos[..., 2])[act], np.asarray(lay.size[..., 2])[act] / 2,
                              atol=1e-6)
-  # No two footprints overlap by more than 2 mm; the check itself flags a forced overlap.
+  # No two collision footprints overlap by more than 2 mm; the check flags a forced overlap.
   host = prompts.to_host(lay)
   assert not _overlapping(host)[ok].any()
   moved = jax.tree.map(np.copy, host)
-  moved.pos[:, 1, :2] = _world_boxes(host)[0][:, 0]  # onto slot 0's first box (a frame's bar)
+  moved.pos[:, 1, :2] = _world_boxes(host)[0][:, 0]  # onto slot 0's first collision box
   both = host.active[:, 0] & host.active[:, 1]
   assert both.any() and _overlapping(moved)[both].all()
   # Goals point at real objects.
@@ -101,7 +101,7 @@ def test_layouts_valid(run):
 def _world_boxes(lay):
   """Footprint boxes of every slot in world xy: centres [B, N, 2], half sizes [B, N, 2], yaws
   [B, N], used [B, N] with N = 8 slots x 5 boxes."""
-  b = base.BOXES[lay.obj_type]  # [B, 8, 5, 10]
+  b = base.HULL_BOXES[lay.obj_type]  # [B, 8, 5, 10] collision boxes
   ext = base.EXTENT[lay.obj_type]
   scale = np.where(ext > 0, lay.size / np.where(ext > 0, ext, 1), 1)[:, :, None, :2]
   c, h = b[..., :2] * scale, b[..., 7:9] * scale

@@ -98,6 +98,19 @@ def _footprint_table() -> np.ndarray:
 
 
 BOXES = _footprint_table()  # [T, MAX_BOXES, 10]
+HULL_BOXES = _shapes.box_table("hull")  # [T, MAX_BOXES, 10] what the physics collides with
+
+
+def collision_radius(obj_type, size) -> jnp.ndarray:
+  """Largest xy distance of a hull-box corner from the bbox centre of an object of extents `size`."""
+  b = jnp.asarray(HULL_BOXES)[obj_type]
+  ext = jnp.asarray(EXTENT)[obj_type]
+  scale = jnp.where(ext > 0, size / jnp.where(ext > 0, ext, 1.0), 1.0)[:2]
+  c, h, yaw = b[:, :2] * scale, b[:, 7:9] * scale, yaw_of_quat(b[:, 3:7])
+  signs = jnp.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]])
+  corners = c[:, None, :] + rot2(yaw[:, None], signs[None] * h[:, None, :])  # [B, 4, 2]
+  r = jnp.linalg.norm(corners, axis=-1) * jnp.all(h > 0, -1)[:, None]
+  return jnp.max(r)
 
 
 class Stream:

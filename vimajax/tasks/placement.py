@@ -157,12 +157,13 @@ def sample_free(rs: base.Stream, scene: Scene, diag, candidate_ok: Optional[Call
 
 
 def spawn_diag(obj_type, sampled, scaling=1.0) -> jnp.ndarray:
-  """The erosion diagonal D: the sampled footprint's diagonal (§1.7), or the geometry's when that is
-  larger (only the pan, whose mesh exceeds its size range), so spawned objects never interpenetrate."""
+  """The erosion diagonal D: the sampled footprint's diagonal (§1.7), or twice the collision
+  radius when that is larger (only the pan, whose mesh exceeds its size range), so spawned objects
+  never interpenetrate. (Visual-only parts, like the square's outline bars, may overlap as in VIMA.)"""
   sc = jnp.broadcast_to(jnp.asarray(scaling, jnp.float32), (3,))
   ssize = jnp.asarray(sampled, jnp.float32) * sc
   geo = base.geometry_size(obj_type, sampled, sc)
-  return jnp.maximum(jnp.linalg.norm(ssize[:2]), jnp.linalg.norm(geo[:2]))
+  return jnp.maximum(jnp.linalg.norm(ssize[:2]), 2.0 * base.collision_radius(obj_type, geo))
 
 
 def put(scene: Scene, slot: int, obj_type, sampled, texture, fixed, xy, yaw, *, scaling=1.0,
@@ -195,9 +196,9 @@ def place(rs: base.Stream, scene: Scene, slot: int, obj_type, sampled, texture, 
 def move(rs: base.Stream, scene: Scene, slot: int,
          candidate_ok: Optional[Callable] = None) -> Scene:
   """Move an existing object to a random free pose; the occupancy still shows it where it is."""
-  xy, yaw, ok = sample_free(rs, scene, jnp.maximum(jnp.linalg.norm(scene.sample_size[slot, :2]),
-                                                   jnp.linalg.norm(scene.size[slot, :2])),
-                            candidate_ok)
+  diag = jnp.maximum(jnp.linalg.norm(scene.sample_size[slot, :2]),
+                     2.0 * base.collision_radius(scene.obj_type[slot], scene.size[slot]))
+  xy, yaw, ok = sample_free(rs, scene, diag, candidate_ok)
   pos = scene.pos[slot].at[:2].set(xy)
   active = scene.active[slot]
   return scene.replace(pos=scene.pos.at[slot].set(jnp.where(active, pos, scene.pos[slot])),
