@@ -56,7 +56,9 @@ def run(request):
 
 def test_kinematic_oracle_success_and_steps(run):
   ok = np.asarray(run["ep"].ok)
-  assert ok.mean() >= 0.9, f"sampling failed in {1 - ok.mean():.0%} of episodes"
+  # Sampling may fail as in VIMA (the harness moves to the next seed): e.g. task 02 with a frame
+  # container and a frame distractor leaves no room (6 of 64 train seeds).
+  assert ok.mean() >= 0.85, f"sampling failed in {1 - ok.mean():.0%} of episodes"
   succ = np.asarray(run["r"]["success"])[ok]
   assert succ.mean() >= 0.95, succ.mean()
   assert not np.asarray(run["r"]["failure"])[ok].any()
