@@ -7,9 +7,13 @@ MiniLM (`lm.tiny`, same tokenizer) and a 1-layer 32-wide crop ViT / bbox MLP ins
 """
 from __future__ import annotations
 
+import jax
 import numpy as np
 import optax
 import pytest
+
+# Before the CPU client starts: synchronous dispatch (see train_lib on the jaxlib 0.10 CPU hang).
+jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 from train import input_pipeline as ip
 from train import optim
@@ -31,7 +35,7 @@ def tiny_config(dataset, **kw):
   values = {
       "lm.tiny": True, "model.vit_width": 32, "model.vit_layers": 1, "model.vit_heads": 2,
       "model.vit_output_dim": 32, "model.bbox_hidden": 32, "model.dtype": "float32",
-      "model.max_prompt_len": 128, "max_prompt_items": 48, "t_buckets": (4,), "batch_size": 8,
+      "model.max_prompt_len": 128, "max_prompt_items": 48, "t_buckets": (4,), "batch_size": 4,
       "num_workers": 0, "num_threads": 2, "prefetch": 2, "dataset": dataset,
       "val_dataset": dataset, "progress": False, "lr": 1e-3, "warmup_steps": 10,
       "cosine_steps": 1000, "log_every": 10, "eval_every": 10_000, "checkpoint_every": 10_000}
@@ -175,7 +179,7 @@ def test_split_is_disjoint_and_stable():
 
 def test_pipeline_batches_and_resumed_order(dataset):
   import models
-  c = tiny_config(dataset, batch_size=4)
+  c = tiny_config(dataset)
   spec = ip.make_spec(c, models.get_config(**c.model.to_dict()))
   ids = np.arange(8)
   full = [(b, i) for b, i in ip.train_batches(dataset, ids, spec, 0, 4)]

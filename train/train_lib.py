@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import time
 from pathlib import Path
 
@@ -122,9 +123,13 @@ def to_global(batch, sharding):
 
 def init_state(config, model, tx_fn, lm_params, example, repl):
   key = jax.random.key(config.seed)
-  init = jax.jit(lambda k, b: model.init({"params": k, "dropout": k}, b, deterministic=True),
-                 out_shardings=repl)
-  params = init(jax.random.fold_in(key, 1), example)["params"]
+  init = lambda k, b: model.init({"params": k, "dropout": k}, b, deterministic=True)
+  if jax.default_backend() == "cpu":
+    # Op by op on the CPU: jitted, XLA runs the orthogonal inits' LAPACK QR calls concurrently and
+    # jaxlib 0.10 CPU then deadlocks (all threads idle; shared/notes/stack-probe.md).
+    params = jax.device_put(init(jax.random.fold_in(key, 1), example)["params"], repl)
+  else:
+    params = jax.jit(init, out_shardings=repl)(jax.random.fold_in(key, 1), example)["params"]
   params = jax.tree.map(lambda p: p.astype(jnp.float32), params)
   if lm_params is not None:
     want = jax.tree.map(jnp.shape, params["lm"])
@@ -142,9 +147,10 @@ def train_and_evaluate(config, workdir: str | Path, log=print) -> dict:
   """Trains config.num_train_steps steps in `workdir` (resuming from its latest checkpoint);
   returns a summary dict (also written to <workdir>/summary.json)."""
   init_distributed(config)
-  if jax.default_backend() == "cpu":
-    # jaxlib 0.10 CPU: queued async executions sometimes never finish (shared/notes/stack-probe.md,
-    # seen here too: every XLA worker idle in block_until_ready); run CPU steps synchronously.
+  if os.environ.get("JAX_PLATFORMS", "") == "cpu":
+    # jaxlib 0.10 CPU sometimes never finishes an execution (every XLA worker idle in
+    # block_until_ready; shared/notes/stack-probe.md, seen here at batch 8). Synchronous dispatch
+    # (effective only before the CPU client starts) and small CPU batches avoid it so far.
     jax.config.update("jax_cpu_enable_async_dispatch", False)
   workdir = Path(workdir)
   lead = jax.process_index() == 0
