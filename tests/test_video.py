@@ -1,5 +1,6 @@
 """Episode videos and the prompt drawing: the files decode with the expected frame count and size,
-and the prompt picture follows vima-bench §8.5 (a). Executor: kinematic (idealised, fast on CPU)."""
+and the prompt picture follows vima-bench §8.5 (a).
+Executor: kinematic (idealised, fast on CPU)."""
 import imageio.v3 as iio
 import numpy as np
 import pytest

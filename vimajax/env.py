@@ -5,10 +5,11 @@
 
 Under the hood everything is a batch: the task functions (`vimajax.tasks`, dispatched by a
 `vimajax.rollout.TaskSet`) and the executor are pure functions on ONE env, batched by the single
-`jax.vmap` of `_Programs` and compiled once per (tasks, configs, executor); a single env is a batch of
-one. Observations and prompt images are drawn on the host with `vimajax.render.CpuRenderer` (every
-backend) and relabelled to VIMA's segmentation ids (plane 0, table 1, objects from 5 with suction /
-4 with spatula in slot order, 255 empty; prompt object image: object 0; prompt scene: objects 2..).
+`jax.vmap` of `_Programs` and compiled once per (tasks, configs, executor); a single env is a
+batch of one. Observations and prompt images are drawn on the host with
+`vimajax.render.CpuRenderer` (every backend; the GPU batch renderer is not wired in yet) and
+relabelled to VIMA's segmentation ids (plane 0, table 1, objects from 5 with suction / 4 with the
+spatula in slot order, 255 empty; prompt object image: object 0; prompt scene: objects 2, 3, ...).
 
 Executors: "physics" (`vimajax.primitives` pick-place / push in the MJX world; a failed primitive
 ends the episode with done=True, like VIMA's motion timeout) or "kinematic", an IDEALISED executor
@@ -130,7 +131,8 @@ def validate_action(action, batch: int | None = None) -> dict:
   whose dtype casts safely to float32 (float64 rejected; lists converted); inside the bounds."""
   if not isinstance(action, dict):
     raise ActionError(f"an action is a dict with keys {list(ACTION_KEYS)}, got {type(action)}")
-  missing, extra = [k for k in ACTION_KEYS if k not in action], sorted(set(action) - set(ACTION_KEYS))
+  missing = [k for k in ACTION_KEYS if k not in action]
+  extra = sorted(set(action) - set(ACTION_KEYS))
   if missing or extra:
     raise ActionError(f"action keys must be exactly {list(ACTION_KEYS)}; missing {missing}, "
                       f"unexpected {extra}")
@@ -175,18 +177,21 @@ def _configs(names, task_kwargs):
 
 
 @functools.lru_cache(maxsize=8)
-def _programs(names: tuple, cfgs: tuple, executor: str, backend: str) -> "_Programs":
-  return _Programs(names, cfgs, executor, backend)
+def _programs(names: tuple, cfgs: tuple, executor: str, backend: str,
+              num_envs: int) -> "_Programs":
+  return _Programs(names, cfgs, executor, backend, num_envs)
 
 
 class _Programs:
   """The jitted batched reset / step / oracle of one task set, shared by every env made for it."""
 
-  def __init__(self, names, cfgs, executor, backend):
+  def __init__(self, names, cfgs, executor, backend, num_envs):
     from vimajax import rollout as ro
     from vimajax.world import World, WorldConfig
     self.taskset = ro.TaskSet(names, None, configs=dict(zip(names, cfgs)))
-    self.world = World(WorldConfig(impl="warp" if backend == "warp" else "jax"))
+    # warp sizes its contact buffers for a number of worlds; jax needs no such hint
+    self.world = World(WorldConfig(impl="jax") if backend != "warp" else
+                       WorldConfig(impl="warp", num_envs=num_envs))
     self.executor = executor
     self._renderer = None
     ts, w = self.taskset, self.world
@@ -315,7 +320,8 @@ class BatchEnv:
     self.num_envs = len(self.task_names)
     uniq, cfgs = _configs(self.task_names, task_kwargs)
     self._cfg = dict(zip(uniq, cfgs))
-    self._p = _programs(uniq, cfgs, self.executor, self.backend)
+    self._p = _programs(uniq, cfgs, self.executor, self.backend,
+                        self.num_envs if self.backend == "warp" else 1)
     self._tids = jnp.asarray([ALL_TASKS.index(n) for n in self.task_names], jnp.int32)
     self._ep = None
     self.seed(seed)
@@ -377,7 +383,8 @@ class BatchEnv:
 
   def step(self, action=None, skip_oracle: bool = True):
     """`action`: dict of float32 [B, 2] / [B, 4] (validated, §9.4) or None (no motion).
-    -> (obs, reward float32 [B] (always 0), done bool [B], info {"prompt", "success", "failure"})."""
+    -> (obs, reward float32 [B] (always 0), done bool [B],
+        info {"prompt", "success", "failure"})."""
     if self._ep is None:
       raise EnvError("call reset() before step()")
     b = self.num_envs

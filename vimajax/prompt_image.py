@@ -21,6 +21,7 @@ from PIL import Image, ImageDraw, ImageFont
 from vimajax.tasks.prompts import prompt_pieces
 
 WHITE, BLACK = (255, 255, 255), (0, 0, 0)
+SCENE_ROWS = {"front": 32}  # front view: the table starts at row ~35.6 (vima-bench §2.2)
 _FONTS = ("DejaVuSans.ttf", "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf")
 
 
@@ -54,10 +55,10 @@ def text_image(text: str, height: int = 128, size: int = 20, margin: int = 0) ->
 
 def object_crop(asset: dict, view: str = "front", pad: int = 6) -> np.ndarray:
   """An asset's RGB [H, W, 3] cropped to a square around its objects (segm != 255); the whole
-  image when nothing is segmented. Scene images are returned whole."""
+  image when nothing is segmented. Scene images lose only the background above the table."""
   rgb = _hwc(asset["rgb"][view])
   if asset.get("placeholder_type") == "scene":
-    return rgb
+    return rgb[SCENE_ROWS[view]:] if view in SCENE_ROWS else rgb  # the table, not the sky
   ys, xs = np.nonzero(np.asarray(asset["segm"][view]) != 255)
   if ys.size == 0:
     return rgb

@@ -195,7 +195,7 @@ CATEGORY_TASKS = {"simple_object_manipulation": "visual_manipulation",
 
 
 def record_categories(out_dir="docs/videos", level="L1", seed=0, executor="auto",
-                      scale=0.75, fps=1.0) -> list[dict]:
+                      scale=1.0, fps=1.0) -> list[dict]:
   """`<out_dir>/<category>.gif` for every category of CATEGORY_TASKS (the README's examples)."""
   return [record(t, level, seed, "oracle", str(Path(out_dir) / f"{c}.gif"), executor, scale, fps)
           for c, t in CATEGORY_TASKS.items()]
