@@ -185,20 +185,22 @@ def record(task: str, level: str = "L1", seed: int = 0, policy: str = "oracle",
               executor=env.executor, prompt=env.prompt)
 
 
-# One example task per paper category (vima-bench §0.2) for docs/videos/<category>.gif.
-CATEGORY_TASKS = {"simple_object_manipulation": "visual_manipulation",
-                  "visual_goal_reaching": "rearrange",
-                  "novel_concept_grounding": "novel_adj",
-                  "one_shot_video_imitation": "follow_order",
-                  "visual_constraint_satisfaction": "sweep_without_exceeding",
-                  "visual_reasoning": "manipulate_old_neighbor"}
+# One example episode (task, L1 seed) per paper category (vima-bench §0.2) for
+# docs/videos/<category>.gif; follow_order seed 0 restacks back to its start, so seed 1.
+CATEGORY_EPISODES = {"simple_object_manipulation": ("visual_manipulation", 0),
+                     "visual_goal_reaching": ("rearrange", 0),
+                     "novel_concept_grounding": ("novel_adj", 0),
+                     "one_shot_video_imitation": ("follow_order", 1),
+                     "visual_constraint_satisfaction": ("sweep_without_exceeding", 0),
+                     "visual_reasoning": ("manipulate_old_neighbor", 0)}
 
 
-def record_categories(out_dir="docs/videos", level="L1", seed=0, executor="auto",
-                      scale=1.0, fps=1.0) -> list[dict]:
-  """`<out_dir>/<category>.gif` for every category of CATEGORY_TASKS (the README's examples)."""
-  return [record(t, level, seed, "oracle", str(Path(out_dir) / f"{c}.gif"), executor, scale, fps)
-          for c, t in CATEGORY_TASKS.items()]
+def record_categories(out_dir="docs/videos", level="L1", executor="auto", scale=1.0,
+                      fps=1.0) -> list[dict]:
+  """`<out_dir>/<category>.gif` for every category of CATEGORY_EPISODES (the README's examples):
+  python -c "from vimajax import video; video.record_categories(executor='kinematic')"."""
+  return [record(t, level, s, "oracle", str(Path(out_dir) / f"{c}.gif"), executor, scale, fps)
+          for c, (t, s) in CATEGORY_EPISODES.items()]
 
 
 def main(argv=None) -> int:
