@@ -33,7 +33,7 @@ DEFAULT_OUT = "data/vima-small"
 BACKENDS = ("auto", "jax", "warp")
 SOURCES = ("auto", "sim", "synthetic")
 # The simulator source: SIM_HOOK[0].SIM_HOOK[1](cfg, num_envs, backend) -> schema.EpisodeSource.
-SIM_HOOK = ("vimajax.rollout", "make_episode_source")
+SIM_HOOK = ("vimajax.sim_source", "make_episode_source")
 
 
 class GenError(ValueError):
