@@ -104,6 +104,7 @@ def pick_batch(world):
   return state, out, jax.device_get(info), world.object_poses
 
 
+@pytest.mark.slow  # MJX compile: 3-10 min on the shared 2-core CPU (seconds once cached)
 def test_pick_place_carries_objects_to_the_commanded_pose(world, pick_batch):
   _, out, info, _ = pick_batch
   pos, quat = jax.vmap(world.object_poses)(out)
@@ -123,6 +124,7 @@ def test_pick_place_carries_objects_to_the_commanded_pose(world, pick_batch):
     assert int(info.steps[i]) <= P.PrimitiveConfig().max_steps
 
 
+@pytest.mark.slow  # MJX compile: 3-10 min on the shared 2-core CPU (seconds once cached)
 def test_out_of_bounds_action_is_clipped(world, pick_batch):
   _, out, info, _ = pick_batch
   pos, _ = world.object_poses(jax.tree_util.tree_map(lambda x: x[3], out))
@@ -130,12 +132,14 @@ def test_out_of_bounds_action_is_clipped(world, pick_batch):
   np.testing.assert_allclose(np.asarray(pos[0, :2]), [0.25, 0.5], atol=POS_TOL)
 
 
+@pytest.mark.slow  # MJX compile: 3-10 min on the shared 2-core CPU (seconds once cached)
 def test_nan_action_fails_without_moving(world, pick_batch):
   state, out, info, _ = pick_batch
   assert bool(info.failed[4]) and int(info.steps[4]) == 0
   np.testing.assert_array_equal(np.asarray(out.data.qpos[4]), np.asarray(state.data.qpos[4]))
 
 
+@pytest.mark.slow  # MJX compile: 3-10 min on the shared 2-core CPU (seconds once cached)
 def test_nan_physics_is_flagged_and_reset_without_spreading(world, pick_batch):
   state, out, info, _ = pick_batch
   assert bool(info.failed[5])
@@ -149,6 +153,7 @@ def test_action_validation_names_the_keys():
     P.clip_action({"pose1_position": np.zeros(2)})
 
 
+@pytest.mark.slow  # MJX compile: 3-10 min on the shared 2-core CPU (seconds once cached)
 def test_push_moves_a_small_block_along_the_segment(world):
   size = (0.03, 0.03, 0.03)
   lay = _stack([_layout([("small block", size, (0.5, 0.0), 0.0)], ee=L.SPATULA),
@@ -162,8 +167,9 @@ def test_push_moves_a_small_block_along_the_segment(world):
   pos, _ = jax.vmap(world.object_poses)(out)
   pos = np.asarray(pos)[:, 0]
   print(f"\npush: steps {info.steps}, final {pos[:, :2]}")
-  assert not np.any(info.failed)
-  # along +x: the blade stops 5 cm short of 0.65, the block ends just ahead of it
-  assert 0.58 < pos[0, 0] < 0.645 and abs(pos[0, 1]) < 0.01
-  # along +y from a block off the first segment
-  assert 0.33 < pos[1, 1] < 0.39 and abs(pos[1, 0] - 0.45) < 0.01
+  assert not np.any(info.failed) and np.all(info.settled)
+  # Along +x: the blade stops 5 cm short of 0.65 (front face at 0.6025); the 1 g block ends ahead
+  # of it, not flung past the commanded end by more than 2 cm.
+  assert 0.6025 + 0.015 - 0.005 < pos[0, 0] < 0.65 + 0.02 and abs(pos[0, 1]) < 0.01
+  # Along +y (the given quaternions are ignored: the blade turns to face +y).
+  assert 0.35 + 0.015 - 0.005 < pos[1, 1] < 0.40 + 0.02 and abs(pos[1, 0] - 0.45) < 0.01
