@@ -144,6 +144,11 @@ def test_deterministic_and_errors():
   assert a["prompt"] == b["prompt"]
   # attempt 0 of visual_manipulation at the train level fails to sample: returned, not raised
   assert a["success"].tolist() == [True, False]
+  # the rotate episode alone (a program of one task, fresh source) is the same episode
+  c = make_episode_source(schema.DataConfig(), 2, "auto").generate(reqs[:1])
+  for k in schema.SOURCE_FIELDS:
+    np.testing.assert_array_equal(a[k][:1], c[k], err_msg=k)
+  assert c["prompt"] == a["prompt"][:1]
   src.close()
   with pytest.raises(SimSourceError, match="valid: kinematic, physics"):
     make_episode_source(schema.DataConfig(), 2, "auto", executor="ideal")

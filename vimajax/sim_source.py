@@ -15,13 +15,17 @@ the default when JAX runs on a GPU). The executor is part of `source.name` ("sim
 "sim-physics"), which gen stores in the dataset identity / manifest and summary.
 Rendering is always the CPU renderer here (the WarpRenderer path is not wired in yet).
 
-Batches are padded to `num_envs` (copies of the last request, discarded) so one program per task
-set serves every round; each env's result depends only on its own request.
+Batches are padded to `num_envs` (copies of the last request, discarded) and a program compiled for
+a task set also serves any subset of it (gen's later rounds), so one program serves every round;
+each env's result depends only on its own request.
 """
 from __future__ import annotations
 
 import concurrent.futures
 import functools
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; read when mujoco is imported
 
 import jax
 import jax.numpy as jnp
@@ -97,6 +101,9 @@ class SimSource(schema.EpisodeSource):
 
   def _program(self, names: tuple[str, ...], level: str):
     """(taskset, sampler, rollout, qpos_fn) for one task set and level, built once."""
+    for (have, lvl), prog in self._programs.items():  # a superset serves (no recompile)
+      if lvl == level and set(names) <= set(have):
+        return prog
     k = (names, level)
     if k not in self._programs:
       from vimajax import rollout as R
