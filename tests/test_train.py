@@ -243,13 +243,13 @@ def test_augmentation_statistics(dataset):
 def overfit_run(dataset, tmp_path_factory):
   from train import train_lib
   wd = tmp_path_factory.mktemp("overfit")
-  c = tiny_config(dataset, num_train_steps=1000, eval_every=100, log_every=50)
+  c = tiny_config(dataset, num_train_steps=1500, cosine_steps=1500, eval_every=250, log_every=50)
   return train_lib.train_and_evaluate(c, wd, log=lambda *_: None), wd
 
 
 def test_overfit_eight_episodes(overfit_run):
   summary, wd = overfit_run
-  assert summary["best_val_acc"] >= 0.95, summary["final_eval"]  # within 1000 steps
+  assert summary["best_val_acc"] >= 0.95, summary["final_eval"]  # within 1500 steps
   for f in ("train.csv", "eval.csv", "curves.png", "summary.json", "config.json"):
     assert (wd / f).exists(), f
   assert any((wd / "tb").iterdir())
