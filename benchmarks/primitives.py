@@ -1,13 +1,17 @@
 """Pick-place primitive: success rate, physics steps and throughput over random trials per object type.
 
     python -m benchmarks.primitives --backend jax --num-envs 4 --trials 8 --types "block,letter A"
-    python -m benchmarks.primitives --backend warp --num-envs 4096 --trials 1000    # GPU, issue 3
+    MJX_WARP_ENABLED=true python -m benchmarks.primitives --backend warp --num-envs 4 --trials 4
+    python -m benchmarks.primitives --backend warp --num-envs 4096 --trials 1000 --max-seconds 170
 
 Each trial: one movable object at a random pose (x in [0.3, 0.7], y in [-0.4, 0.4], any yaw),
-picked at its centre with a random tool yaw and placed at a random pose. Success: the object ends
-within 1 cm and 5 degrees (modulo its symmetry) of the commanded pose and the primitive neither
-failed nor timed out. Compilation and steady state are timed separately; rows go to
-benchmarks/results.csv (success %, mean / max steps, primitives/s).
+picked at its centre with a random tool yaw and placed at a random pose. Success (issue 3): the
+object ends within 1 cm and 5 degrees (modulo its symmetry; symmetry 0 ignores yaw) of the
+commanded pose, and the primitive neither failed nor timed out. One compiled batch program
+(`vimajax.primitives.batch_run`) serves every type: the type is data. Compilation and steady state
+are timed separately. Rows go to benchmarks/results.csv after every type (success %, mean / max
+physics steps, primitives/s, p99 errors), so a run stopped by --max-seconds keeps what it measured;
+types it did not reach get no rows and are named on stdout.
 """
 from __future__ import annotations
 
@@ -25,25 +29,20 @@ from vimajax.assets import encyclopedia as E
 from vimajax.world import World, WorldConfig
 
 BACKENDS = ("jax", "warp")
+POS_TOL, YAW_TOL = 0.01, np.deg2rad(5.0)
 
 
 def default_types() -> list[str]:
   return [o.name for o in E.OBJECTS if o.movable and o.kind in ("kit", "box")]
 
 
-def _fix_slot_ipos(world):
-  # TODO(world): remove once scene.py compiles slot bodies with body_ipos = 0 (see report).
-  if np.abs(np.asarray(world.m.body_ipos)[world.ix.slot_body]).max() > 0:
-    world.m.body_ipos[world.ix.slot_body] = 0.0
-    world.mx = world.mx.replace(body_ipos=jnp.asarray(world.m.body_ipos, world.mx.body_ipos.dtype))
-
-
 def trials(key, type_id: int, n: int, num_slots: int):
-  """n random (layout, action, target xy, target yaw) for one object type, as batched pytrees."""
+  """n random (layout [n], action [n], target xy [n, 2], target yaw [n]) for one object type."""
   o = E.OBJECTS[type_id]
   k = jax.random.split(key, 6)
-  xy0 = jax.random.uniform(k[0], (n, 2), minval=jnp.array([0.3, -0.4]), maxval=jnp.array([0.7, 0.4]))
-  xy1 = jax.random.uniform(k[1], (n, 2), minval=jnp.array([0.3, -0.4]), maxval=jnp.array([0.7, 0.4]))
+  lo, hi = jnp.array([0.3, -0.4]), jnp.array([0.7, 0.4])
+  xy0 = jax.random.uniform(k[0], (n, 2), minval=lo, maxval=hi)
+  xy1 = jax.random.uniform(k[1], (n, 2), minval=lo, maxval=hi)
   yaw = jax.random.uniform(k[2], (n,), minval=-np.pi, maxval=np.pi)
   y0 = jax.random.uniform(k[3], (n,), minval=-np.pi, maxval=np.pi)
   y1 = jax.random.uniform(k[4], (n,), minval=-np.pi, maxval=np.pi)
@@ -63,68 +62,110 @@ def trials(key, type_id: int, n: int, num_slots: int):
   return layouts, action, xy1, yaw + y1 - y0
 
 
-def run(backend: str, num_envs: int, num_trials: int, types: list[str], seed: int = 0):
+def errors(pos, quat, xy1, yaw1, symmetry: float):
+  """Position error [n] (m) and yaw error [n] (rad, folded by the symmetry; 0 when it is 0) of
+  object poses pos [n, 3], quat [n, 4] (wxyz) against targets xy1 [n, 2], yaw1 [n]."""
+  w, x, y, z = (quat[:, i] for i in range(4))
+  yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+  err_pos = np.linalg.norm(pos[:, :2] - xy1, axis=-1)
+  if symmetry <= 0:
+    return err_pos, np.zeros_like(err_pos)
+  d = np.mod(yaw - yaw1, symmetry)
+  return err_pos, np.minimum(d, symmetry - d)
+
+
+def run(backend: str, num_envs: int, num_trials: int, types: list[str], seed: int = 0,
+        max_seconds: float = float("inf")) -> dict:
+  """Runs the trials; appends rows per type; returns {type: success fraction} for those run."""
   if backend not in BACKENDS:
     raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
   names = {o.name: i for i, o in enumerate(E.OBJECTS)}
   bad = [t for t in types if t not in names]
   if bad:
     raise ValueError(f"unknown object types {bad}; valid: {', '.join(default_types())}")
+  t_begin = time.perf_counter()
   world = World(WorldConfig(impl=backend, num_envs=num_envs))
-  _fix_slot_ipos(world)
-  prim = jax.jit(jax.vmap(lambda s, a: P.pick_place(world, s, a)))
+  prim = jax.jit(lambda s, a: P.batch_run(world, s, a, "pick_place"))
   poses = jax.jit(jax.vmap(world.object_poses))
-  cfg = dict(trials=num_trials, seed=seed)
+  cfg = dict(trials=num_trials, seed=seed, max_steps=P.PrimitiveConfig().max_steps)
+  row = lambda metric, value, unit, c=cfg: results.append(
+      "primitives", metric, value, unit, backend=backend, num_envs=num_envs, config=c)
+  compiled, warm, last_batch, steady_secs, steady_envs = None, False, 0.0, 0.0, 0
+  out_rates, all_ok, all_steps = {}, [], []
   for name in types:
     t = names[name]
     sym = E.OBJECTS[t].symmetry
-    ok_all, steps_all, secs = [], [], 0.0
+    ok_l, steps_l, ep_l, ey_l, secs, ran = [], [], [], [], 0.0, 0
     for b in range(0, num_trials, num_envs):
+      if time.perf_counter() - t_begin + last_batch > max_seconds:
+        break
       key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), t), b)
       lay, act, xy1, yaw1 = trials(key, t, num_envs, world.ix.num_slots)
       state = world.batch_reset(lay)
-      if b == 0:
+      if compiled is None:
         t0 = time.perf_counter()
-        jax.block_until_ready(prim(state, act))
-        results.append("primitives", f"compile+first pick_place ({name})",
-                       time.perf_counter() - t0, "s", backend=backend, num_envs=num_envs,
-                       config=cfg)
+        compiled = prim.lower(state, act).compile()
+        row("compile pick_place batch", time.perf_counter() - t0, "s")
       t0 = time.perf_counter()
-      out, info = jax.block_until_ready(prim(state, act))
-      secs += time.perf_counter() - t0
-      pos, quat = poses(out)
-      w, z = quat[:, 0, 0], quat[:, 0, 3]
-      got_yaw = 2 * jnp.arctan2(z, w)
-      d = jnp.mod(got_yaw - yaw1, sym if sym > 0 else 2 * np.pi)
-      d = jnp.minimum(d, (sym if sym > 0 else 2 * np.pi) - d) * (sym > 0)
-      ok = (jnp.linalg.norm(pos[:, 0, :2] - xy1, axis=-1) < 0.01) & (d < np.deg2rad(5.0))
-      ok = ok & ~info.failed
-      ok_all.append(np.asarray(ok))
-      steps_all.append(np.asarray(info.steps))
-    ok_all, steps_all = np.concatenate(ok_all)[:num_trials], np.concatenate(steps_all)[:num_trials]
-    c = dict(cfg, object=name)
-    results.append("primitives", "pick_place success", 100.0 * ok_all.mean(), "%",
-                   backend=backend, num_envs=num_envs, config=c)
-    results.append("primitives", "pick_place mean steps", float(steps_all.mean()), "steps",
-                   backend=backend, num_envs=num_envs, config=c)
-    results.append("primitives", "pick_place max steps", float(steps_all.max()), "steps",
-                   backend=backend, num_envs=num_envs, config=c)
-    run_envs = len(range(0, num_trials, num_envs)) * num_envs  # every env of every batch ran
-    results.append("primitives", "pick_place throughput", run_envs / max(secs, 1e-9),
-                   "primitives/s", backend=backend, num_envs=num_envs, config=c)
+      out, info = jax.block_until_ready(compiled(state, act))
+      last_batch = time.perf_counter() - t0
+      if warm:
+        secs += last_batch
+        ran += num_envs
+      else:  # the very first call also loads kernels: timed apart, not in the throughput
+        row("first pick_place batch", last_batch, "s")
+        warm = True
+      pos, quat = jax.device_get(poses(out))
+      info = jax.device_get(info)
+      ep, ey = errors(np.asarray(pos[:, 0]), np.asarray(quat[:, 0]), np.asarray(xy1),
+                      np.asarray(yaw1), sym)
+      ok = (ep < POS_TOL) & (ey < YAW_TOL) & ~np.asarray(info.failed)
+      ok_l.append(ok)
+      steps_l.append(np.asarray(info.steps))
+      ep_l.append(ep)
+      ey_l.append(ey)
+    if not ok_l:
+      print(f"[primitives] {name}: not reached within --max-seconds {max_seconds}")
+      continue
+    n = min(num_trials, sum(len(o) for o in ok_l))
+    ok, steps = np.concatenate(ok_l)[:n], np.concatenate(steps_l)[:n]
+    ep, ey = np.concatenate(ep_l)[:n], np.concatenate(ey_l)[:n]
+    c = dict(cfg, object=name, trials=n)
+    row("pick_place success", 100.0 * ok.mean(), "%", c)
+    row("pick_place mean steps", float(steps.mean()), "steps", c)
+    row("pick_place max steps", float(steps.max()), "steps", c)
+    row("pick_place p99 position error", 1000.0 * float(np.quantile(ep, 0.99)), "mm", c)
+    row("pick_place p99 yaw error", float(np.degrees(np.quantile(ey, 0.99))), "deg", c)
+    if ran:
+      row("pick_place throughput", ran / max(secs, 1e-9), "primitives/s", c)
+    out_rates[name] = float(ok.mean())
+    all_ok.append(ok)
+    all_steps.append(steps)
+    steady_secs, steady_envs = steady_secs + secs, steady_envs + ran
+  if all_ok:
+    c = dict(cfg, objects=len(all_ok), trials=int(sum(len(o) for o in all_ok)))
+    row("pick_place success (all types)", 100.0 * np.concatenate(all_ok).mean(), "%", c)
+    row("pick_place max steps (all types)", float(np.concatenate(all_steps).max()), "steps", c)
+    if steady_envs:
+      row("pick_place throughput (all types)", steady_envs / max(steady_secs, 1e-9),
+          "primitives/s", c)
+  print(f"[primitives] wall {time.perf_counter() - t_begin:.1f} s")
+  return out_rates
 
 
 def main():
   p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   p.add_argument("--backend", default="jax", choices=BACKENDS)
   p.add_argument("--num-envs", type=int, default=4)
-  p.add_argument("--trials", type=int, default=8)
+  p.add_argument("--trials", type=int, default=8, help="trials per object type")
   p.add_argument("--types", default="", help="comma-separated object names (default: all kits "
                  "and blocks)")
   p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--max-seconds", type=float, default=float("inf"),
+                 help="wall budget: no batch starts that would end after it (est. from the last)")
   a = p.parse_args()
   types = [t.strip() for t in a.types.split(",") if t.strip()] or default_types()
-  run(a.backend, a.num_envs, a.trials, types, a.seed)
+  run(a.backend, a.num_envs, a.trials, types, a.seed, a.max_seconds)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,10 @@
-"""VIMA-Bench action primitives (spec §1.5, §1.6) on ONE env: suction pick-place and spatula push.
+"""VIMA-Bench action primitives (spec §1.5, §1.6): suction pick-place and spatula push.
 
-Each primitive is one bounded `lax.while_loop` over physics steps. Before the loop it clips the
+`run` / `pick_place` / `push` work on ONE env; `batch_run` is the batched form (a while_loop over a
+vmapped step, early exit when every env is done), the one that works on MJX-Warp. Plans and
+controllers live in `vimajax.motion`.
+
+Each primitive is one bounded loop over physics steps. Before the loop it clips the
 action to the bounds (§1.5), solves the closed-form IK for a few joint *waypoints* (vertical
 columns over the pick / place points and the push segment) and afterwards only interpolates
 between them in joint space. Per step, a small controller reads a `Sense` of the state (contacts,
@@ -27,75 +31,11 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+
+from vimajax.motion import (PICK, POS_HIGH, POS_LOW, PUSH, Ctrl, Plan, PrimitiveConfig,  # noqa: F401
+                            Sense, clip_action, control_pick_place, control_push, init_ctrl,
+                            plan_pick_place, plan_push)
 from flax import struct
-
-from vimajax import ik
-from vimajax import kinematics as kin
-
-POS_LOW, POS_HIGH = (0.25, -0.5), (0.75, 0.5)  # §1.5 action bounds (x, y)
-PICK, PUSH = 0, 1
-
-
-@dataclasses.dataclass(frozen=True)
-class PrimitiveConfig:
-  max_steps: int = 240  # loop bound (physics steps) per primitive
-  dt: float = 1.0 / 240.0  # the world's physics step (vimajax.world)
-  top_height: float = 0.32  # pre-pick / pre-place height (§1.6); cap of every motion
-  push_top_height: float = 0.31
-  push_height: float = 0.005
-  column: tuple = (0.32, 0.24, 0.17, 0.11, 0.07, 0.04, 0.015, -0.01, -0.03)  # IK heights
-  min_column_height: float = 0.17  # every waypoint up to here must be reachable
-  push_waypoints: int = 8
-  v_fast: float = 2.4  # m/s, free descent and lift
-  v_slow: float = 0.4  # m/s, final approach to a contact
-  v_up: float = 2.4  # m/s, lifts and retreats
-  slow_zone: float = 0.03  # m above the expected contact where descent slows
-  clearance: float = 0.03  # m kept between the carried bottom and every object top
-  retreat: float = 0.08  # m above the highest object where the retreat ends
-  joint_speed: tuple = (6.0, 6.0, 6.0, 12.0, 12.0, 20.0)  # rad/s caps for the column blends
-  min_blend_steps: int = 20
-  push_speed: float = 0.6  # m/s, cruise speed of the push
-  push_accel: float = 6.0  # m/s^2 speeding up behind the objects
-  push_decel: float = 2.5  # m/s^2 slowing down: below friction (0.5 g) so objects stop with it
-  settle_speed: float = 5e-3
-  release_spin: float = 0.1  # rad/s: release once the held object turns slower than this ...
-  release_wait: int = 12  # ... or after this many steps resting on the surface
-  place_lift: float = 0.001  # m above the tip height at touch where the place holds
-  # Velocity feed-forward (s): joint damping / kp, so a position servo has no velocity lag.
-  # Empty: read from the world's model.
-  lead: tuple = ()
-
-
-@struct.dataclass
-class Sense:
-  """What the controller reads each step (one env; S object slots)."""
-  tip_z: jnp.ndarray  # [] tool-tip height
-  tip_slot: jnp.ndarray  # int32 [] a slot the tip touches, -1 if none
-  tip_any: jnp.ndarray  # bool [] tip touches anything (ground included)
-  held: jnp.ndarray  # int32 [] held slot, -1 if none
-  held_touch: jnp.ndarray  # bool [] held object touches anything but the tool
-  held_bottom: jnp.ndarray  # [] lowest point of the held object (tip_z - 5 mm if none)
-  held_spin: jnp.ndarray  # [] angular speed of the held object (0 if none)
-  xy: jnp.ndarray  # [S, 2] object centres
-  top: jnp.ndarray  # [S] highest point of each active object (-1 inactive)
-  radius: jnp.ndarray  # [S] footprint radius
-  speed: jnp.ndarray  # [] max linear speed of the movable objects
-  bad: jnp.ndarray  # bool [] non-finite physics state
-
-
-@struct.dataclass
-class Ctrl:
-  stage: jnp.ndarray  # int32 []
-  t: jnp.ndarray  # int32 [] steps in the stage
-  u: jnp.ndarray  # [] blend progress 0..1 (smoothed with min-jerk); push: metres pushed
-  v: jnp.ndarray  # [] push speed (m/s)
-  z: jnp.ndarray  # [] commanded tool-tip height
-  q_start: jnp.ndarray  # [6]
-  q_ref: jnp.ndarray  # [6] previous joint reference (for the velocity feed-forward)
-  grasped: jnp.ndarray  # bool []
-  done: jnp.ndarray  # bool []
-  failed: jnp.ndarray  # bool []
-  steps: jnp.ndarray  # int32 []
 
 
 @struct.dataclass
@@ -104,240 +44,6 @@ class PrimitiveInfo:
   failed: jnp.ndarray  # bool []
   grasped: jnp.ndarray  # bool [] suction held an object (pick-place)
   steps: jnp.ndarray  # int32 [] physics steps spent
-
-
-def _minjerk(u):
-  u = jnp.clip(u, 0.0, 1.0)
-  return u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
-
-
-def clip_action(action: dict) -> tuple[dict, jnp.ndarray]:
-  """Clips positions to the bounds and quaternions to [-1, 1] (§1.5, §9.4). Returns
-  (clipped action, bool [] True when a value was NaN; NaNs are replaced so physics stays finite)."""
-  keys = ("pose0_position", "pose0_rotation", "pose1_position", "pose1_rotation")
-  missing = [k for k in keys if k not in action]
-  if missing:
-    raise KeyError(f"action lacks {missing}; valid keys: {', '.join(keys)}")
-  out, bad = {}, jnp.asarray(False)
-  for k in keys:
-    v = jnp.asarray(action[k], jnp.float32)
-    bad = bad | ~jnp.all(jnp.isfinite(v))
-    if k.endswith("position"):
-      v = jnp.clip(jnp.nan_to_num(v, nan=0.5), jnp.array(POS_LOW), jnp.array(POS_HIGH))
-    else:
-      v = jnp.clip(jnp.nan_to_num(v, nan=0.0), -1.0, 1.0)
-      v = jnp.where(jnp.all(v == 0.0), jnp.array([0.0, 0, 0, 1]), v)
-    out[k] = v
-  return out, bad
-
-
-# ------------------------------------------------------------------------------------ IK plans
-def _column(cfg, xy, yaw, seed):
-  """Joint waypoints over `xy` at the `cfg.column` heights. -> (q [K, 6], ok bool [])."""
-  h = jnp.asarray(cfg.column, jnp.float32)
-  pos = jnp.concatenate([jnp.broadcast_to(xy, (h.shape[0], 2)), h[:, None]], -1)
-  q, ok, _, _ = jax.vmap(lambda p: ik.solve(p, yaw, seed, wrap=False))(pos)
-  # Heights above the reach (far corners) reuse the highest reachable waypoint.
-  for k in range(h.shape[0] - 2, -1, -1):
-    q = q.at[k].set(jnp.where(ok[k], q[k], q[k + 1]))
-  return q, jnp.all(jnp.where(h <= cfg.min_column_height, ok, True))
-
-
-def _at_height(cfg, col, z):
-  """Piecewise-linear joint interpolation of a column at height z. col [K, 6] -> [6]."""
-  h = jnp.asarray(cfg.column[::-1], jnp.float32)
-  return jax.vmap(lambda c: jnp.interp(z, h, c[::-1]), in_axes=1)(col)
-
-
-def _blend_steps(cfg, qa, qb):
-  """Steps for a min-jerk blend qa -> qb under the joint speed caps (peak = 1.875 x mean)."""
-  t = jnp.max(1.875 * jnp.abs(qb - qa) / jnp.asarray(cfg.joint_speed)) / cfg.dt
-  return jnp.maximum(jnp.ceil(t), cfg.min_blend_steps)
-
-
-def _top_at(sense, xy, exclude):
-  """Estimated surface height under xy (ground 0), ignoring slot `exclude`."""
-  s = jnp.arange(sense.top.shape[0])
-  near = jnp.linalg.norm(sense.xy - xy, axis=-1) < sense.radius + 0.01
-  return jnp.max(jnp.where(near & (s != exclude), sense.top, 0.0), initial=0.0)
-
-
-def _max_top(sense, exclude):
-  s = jnp.arange(sense.top.shape[0])
-  return jnp.max(jnp.where(s != exclude, sense.top, 0.0), initial=0.0)
-
-
-@struct.dataclass
-class Plan:
-  kind: int = struct.field(pytree_node=False)
-  col0: jnp.ndarray  # [K, 6] column over pose0 (pick / push start)
-  col1: jnp.ndarray  # [K, 6] column over pose1 (place / push end)
-  seg: jnp.ndarray  # [W, 6] push segment at push height (push only; else zeros)
-  xy0: jnp.ndarray  # [2]
-  xy1: jnp.ndarray  # [2]
-  blend0: jnp.ndarray  # [] steps of the approach blend
-  blend1: jnp.ndarray  # [] steps of the move blend (pick-place) / push length in m (push)
-  ok: jnp.ndarray  # bool [] every waypoint reachable and the action finite
-
-
-def plan_pick_place(cfg: PrimitiveConfig, action: dict, q_start) -> Plan:
-  a, bad = clip_action(action)
-  yaw0 = kin.quat_xyzw_to_yaw(a["pose0_rotation"])
-  yaw1 = kin.quat_xyzw_to_yaw(a["pose1_rotation"])
-  col0, ok0 = _column(cfg, a["pose0_position"], yaw0, q_start)
-  col1, ok1 = _column(cfg, a["pose1_position"], yaw1, col0[0])
-  return Plan(PICK, col0, col1, jnp.zeros((cfg.push_waypoints, 6)), a["pose0_position"],
-              a["pose1_position"], _blend_steps(cfg, q_start, col0[0]),
-              _blend_steps(cfg, col0[0], col1[0]), ok0 & ok1 & ~bad)
-
-
-def plan_push(cfg: PrimitiveConfig, action: dict, q_start) -> Plan:
-  a, bad = clip_action(action)
-  p0, p1 = a["pose0_position"], a["pose1_position"]
-  delta = p1 - p0
-  length = jnp.linalg.norm(delta)
-  d = jnp.where(length > 1e-6, delta / jnp.maximum(length, 1e-6), jnp.array([1.0, 0.0]))
-  p0, p1 = p0 - 0.02 * d, p1 - 0.05 * d  # §1.6: start 2 cm behind, stop 5 cm short
-  yaw = jnp.arctan2(d[1], d[0])  # blade face perpendicular to d; the quaternions are ignored
-  col0, ok0 = _column(cfg, p0, yaw, q_start)
-  w = jnp.linspace(0.0, 1.0, cfg.push_waypoints)
-  pts = jnp.concatenate([p0 + w[:, None] * (p1 - p0),
-                         jnp.full((cfg.push_waypoints, 1), cfg.push_height)], -1)
-  seed = _at_height(cfg, col0, jnp.float32(cfg.push_height))
-  seg, oks, _, _ = jax.vmap(lambda p: ik.solve(p, yaw, seed, wrap=False))(pts)
-  col1, ok1 = _column(cfg, p1, yaw, seg[-1])
-  push_len = jnp.linalg.norm(p1 - p0)  # under 3 cm apart, p1 - 5 cm d lies behind: pushes back
-  return Plan(PUSH, col0, col1, seg, p0, p1, _blend_steps(cfg, q_start, col0[0]), push_len,
-              ok0 & ok1 & jnp.all(oks) & ~bad)
-
-
-# ------------------------------------------------------------------------------------ control
-ST_APPROACH, ST_CARRY, ST_PLACE, ST_RETREAT, ST_DONE = 0, 1, 2, 3, 4
-
-
-def _approach(cfg, plan, c, sn, floor):
-  """Stage A: blend to column 0 while descending once clear. -> (u, z, ctrl)."""
-  u = jnp.minimum(c.u + 1.0 / plan.blend0, 1.0)
-  top0 = _top_at(sn, plan.xy0, -1)
-  v = jnp.where(c.z > top0 + cfg.slow_zone, cfg.v_fast, cfg.v_slow) * cfg.dt
-  clear = _max_top(sn, -1) + cfg.clearance
-  z = jnp.where((u >= 1.0) | (c.z - v >= clear), jnp.maximum(c.z - v, floor), c.z)
-  rise = jnp.minimum(c.z + cfg.v_fast * cfg.dt, clear)  # started low: climb before crossing
-  z = jnp.where((c.z < clear) & (u < 1.0), rise, z)
-  q = c.q_start + (_at_height(cfg, plan.col0, z) - c.q_start) * _minjerk(u)
-  return u, z, q
-
-
-def _control_pick_place(cfg: PrimitiveConfig, plan: Plan, c: Ctrl, sn: Sense):
-  """One control step. -> (Ctrl, ctrl [6], attach bool [], attach slot int32 [], release bool [])."""
-  nxt = lambda **kw: c.replace(t=c.t + 1, steps=c.steps + 1, **kw)
-  floor = jnp.float32(cfg.column[-1])
-  # A: approach and descend until the tip touches anything.
-  ua, za, qa = _approach(cfg, plan, c, sn, floor)
-  touch = sn.tip_any
-  attach = (c.stage == ST_APPROACH) & touch & (sn.tip_slot >= 0)
-  # B: lift until clear, blend to column 1, descend until the held object touches.
-  hold = jnp.maximum(sn.tip_z - sn.held_bottom, 0.005)
-  clear_b = _max_top(sn, sn.held) + hold + cfg.clearance
-  go = (c.u > 0.0) | (c.z >= clear_b - 1e-3)  # once clear, the blend never stops
-  ub = jnp.where(go, jnp.minimum(c.u + 1.0 / plan.blend1, 1.0), c.u)
-  top1 = _top_at(sn, plan.xy1, sn.held)
-  v_dn = jnp.where(sn.held_bottom > top1 + cfg.slow_zone, cfg.v_fast, cfg.v_slow) * cfg.dt
-  up = jnp.minimum(c.z + cfg.v_up * cfg.dt, cfg.top_height)
-  down = jnp.where((ub >= 1.0) | (c.z - v_dn >= clear_b), jnp.maximum(c.z - v_dn, floor), c.z)
-  zb = jnp.where(ub < 0.5, up, down)
-  sb = _minjerk(ub)
-  qb = (1 - sb) * _at_height(cfg, plan.col0, zb) + sb * _at_height(cfg, plan.col1, zb)
-  placed = (c.u >= 1.0) & sn.held_touch
-  lost = sn.held < 0  # nothing held: go back up over the pick point (§1.6 step 7)
-  # PLACE: resting on the surface, hold still until the object stops turning (its VIMA inertia
-  # of 1 kg m^2 would keep any spin after release), then release.
-  release = (c.stage == ST_PLACE) & ((sn.held_spin < cfg.release_spin) | (c.t >= cfg.release_wait))
-  # C: retreat above every object, wait for the objects to settle.
-  z_ret = jnp.minimum(_max_top(sn, -1) + cfg.retreat, cfg.top_height)
-  zc = jnp.minimum(c.z + cfg.v_up * cfg.dt, jnp.maximum(z_ret, c.z))
-  sc = _minjerk(c.u)
-  qc = (1 - sc) * _at_height(cfg, plan.col0, zc) + sc * _at_height(cfg, plan.col1, zc)
-  finished = (c.z >= z_ret - 1e-4) & (sn.speed < cfg.settle_speed) & (c.t >= 2)
-
-  st = c.stage
-  qp = _at_height(cfg, plan.col1, c.z)
-  ctrl = jnp.where(st == ST_APPROACH, qa, jnp.where(st == ST_CARRY, qb,
-                                                    jnp.where(st == ST_PLACE, qp, qc)))
-  new = jnp.where(st == ST_APPROACH, jnp.where(touch, ST_CARRY, st),
-                  jnp.where(st == ST_CARRY,
-                            jnp.where(lost, ST_RETREAT, jnp.where(placed, ST_PLACE, st)),
-                            jnp.where(st == ST_PLACE, jnp.where(release, ST_RETREAT, st),
-                                      jnp.where(finished, ST_DONE, st))))
-  u = jnp.where(st == ST_APPROACH, jnp.where(touch, 0.0, ua),
-                jnp.where(st == ST_CARRY, jnp.where(lost, 0.0, ub), c.u))
-  z_rest = sn.tip_z + cfg.place_lift  # hold where it touched: pressing on would tilt it
-  z = jnp.where(st == ST_APPROACH, za, jnp.where(st == ST_CARRY, jnp.where(placed, z_rest, zb),
-                                                 jnp.where(st == ST_PLACE, c.z, zc)))
-  c2 = nxt(stage=new, u=u, z=z, done=new == ST_DONE,
-           grasped=c.grasped | ((st == ST_CARRY) & (sn.held >= 0)))
-  c2 = c2.replace(t=jnp.where(new != st, 0, c2.t))
-  return c2, ctrl, attach, jnp.maximum(sn.tip_slot, 0), release
-
-
-def _control_push(cfg: PrimitiveConfig, plan: Plan, c: Ctrl, sn: Sense):
-  """One control step of the push. Same outputs as control_pick_place (never attaches)."""
-  floor = jnp.float32(cfg.push_height)
-  ua, za, qa = _approach(cfg, plan, c, sn, floor)
-  down = (za <= floor + 1e-6) & (ua >= 1.0)
-  # P: push along the segment waypoints: trapezoidal speed along the straight line.
-  length = plan.blend1
-  left = jnp.maximum(length - c.u, 0.0)
-  v = jnp.minimum(c.v + cfg.push_accel * cfg.dt,
-                  jnp.minimum(cfg.push_speed, jnp.sqrt(2.0 * cfg.push_decel * left)))
-  v = jnp.maximum(v, 0.02)  # always progress
-  dist = jnp.minimum(c.u + v * cfg.dt, length)
-  up_ = jnp.where(length > 1e-6, dist / jnp.maximum(length, 1e-6), 1.0)
-  w = plan.seg.shape[0]
-  x = up_ * (w - 1)
-  i = jnp.clip(jnp.floor(x).astype(jnp.int32), 0, w - 2)
-  f = x - i
-  qp = (1 - f) * plan.seg[i] + f * plan.seg[i + 1]
-  # C: lift over the end point and settle.
-  z_ret = jnp.minimum(_max_top(sn, -1) + cfg.retreat, cfg.push_top_height)
-  zc = jnp.minimum(c.z + cfg.v_up * cfg.dt, jnp.maximum(z_ret, c.z))
-  qc = _at_height(cfg, plan.col1, zc)
-  finished = (c.z >= z_ret - 1e-4) & (sn.speed < cfg.settle_speed) & (c.t >= 2)
-
-  st = c.stage
-  ctrl = jnp.where(st == ST_APPROACH, qa, jnp.where(st == ST_CARRY, qp, qc))
-  new = jnp.where(st == ST_APPROACH, jnp.where(down, ST_CARRY, st),
-                  jnp.where(st == ST_CARRY, jnp.where(up_ >= 1.0, ST_RETREAT, st),
-                            jnp.where(finished, ST_DONE, st)))
-  u = jnp.where(st == ST_APPROACH, jnp.where(down, 0.0, ua), jnp.where(st == ST_CARRY, dist, c.u))
-  z = jnp.where(st == ST_APPROACH, za, jnp.where(st == ST_CARRY, floor, zc))
-  c2 = c.replace(stage=new, u=u, z=z, v=jnp.where(st == ST_CARRY, v, 0.0), done=new == ST_DONE,
-                 t=c.t + 1, steps=c.steps + 1)
-  c2 = c2.replace(t=jnp.where(new != st, 0, c2.t))
-  no = jnp.asarray(False)
-  return c2, ctrl, no, jnp.asarray(0, jnp.int32), no
-
-
-def _feed_forward(core):
-  def control(cfg, plan, c, sn):
-    c2, q, att, slot, rel = core(cfg, plan, c, sn)
-    lead = jnp.asarray(cfg.lead, q.dtype) if cfg.lead else jnp.zeros_like(q)
-    ctrl = q + lead * (q - c.q_ref) / cfg.dt
-    return c2.replace(q_ref=q), ctrl, att, slot, rel
-  control.__doc__ = core.__doc__
-  return control
-
-
-control_pick_place = _feed_forward(_control_pick_place)
-control_push = _feed_forward(_control_push)
-
-
-def init_ctrl(plan: Plan, q_start, tip_z, top_height) -> Ctrl:
-  z = jnp.minimum(jnp.maximum(tip_z, 0.0), top_height)
-  return Ctrl(stage=jnp.asarray(ST_APPROACH, jnp.int32), t=jnp.asarray(0, jnp.int32),
-              u=jnp.float32(0.0), v=jnp.float32(0.0), z=jnp.asarray(z, jnp.float32), q_start=q_start, q_ref=q_start,
-              grasped=jnp.asarray(False), done=~plan.ok, failed=~plan.ok,
-              steps=jnp.asarray(0, jnp.int32))
 
 
 # ------------------------------------------------------------------------------------ world loop
@@ -401,40 +107,105 @@ def with_model(cfg: PrimitiveConfig, m, arm_dof) -> PrimitiveConfig:
   return dataclasses.replace(cfg, dt=float(m.opt.timestep), lead=lead)
 
 
-def _run(world, cfg, state, planner, control, action):
-  cfg = with_model(cfg, world.m, world.ix.arm_dof)
+KINDS = {"pick_place": (plan_pick_place, control_pick_place),
+         "push": (plan_push, control_push)}
+
+
+def _merge(base, other, take):
+  """Per-env select of WorldStates: `other` where take, else `base`. MJX-Warp keeps its contact
+  buffer unbatched (one for all worlds): Data is merged with `Data.where`, which keeps `base`'s
+  buffer; a tree map would broadcast it and break the next Warp call."""
+  pick = lambda a, b: jnp.where(take, a, b)
+  return base.replace(data=base.data.where(take, other.data),
+                      layout=jax.tree_util.tree_map(pick, other.layout, base.layout),
+                      hold_qpos=pick(other.hold_qpos, base.hold_qpos),
+                      held=pick(other.held, base.held), held_rel=pick(other.held_rel, base.held_rel),
+                      world_id=pick(other.world_id, base.world_id))
+
+
+def _start(world, cfg, kind, state, action):
+  """Plan and initial controller of one env. -> (Plan, Ctrl)."""
+  planner, _ = KINDS[kind]
   d = state.data
-  arm = jnp.asarray(world.ix.arm_qpos)
-  q_start = jnp.where(jnp.all(jnp.isfinite(d.ctrl)), d.ctrl, d.qpos[arm])
+  q_start = jnp.where(jnp.all(jnp.isfinite(d.ctrl)), d.ctrl, d.qpos[jnp.asarray(world.ix.arm_qpos)])
   plan = planner(cfg, action, q_start)
   top = cfg.top_height if plan.kind == PICK else cfg.push_top_height
-  c0 = init_ctrl(plan, q_start, world.tool_tip_pose(state)[0][2], top)
+  return plan, init_ctrl(plan, q_start, world.tool_tip_pose(state)[0][2], top)
 
-  def cond(carry):
-    return ~carry[1].done & (carry[1].steps < cfg.max_steps)
 
-  def body(carry):
-    st, c = carry
-    sn = sense(world, st)
-    c2, ctrl, att, slot, rel = control(cfg, plan, c, sn)
-    st = world.step(_suction(world, st, att, slot, rel), ctrl)
-    return st, c2.replace(done=c2.done | sn.bad, failed=c2.failed | sn.bad)
+def _live(cfg, c):
+  return ~c.done & (c.steps < cfg.max_steps)
 
-  st, c = jax.lax.while_loop(cond, body, (state, c0))
+
+def _tick(world, cfg, kind, plan, st, c, freeze: bool):
+  """One control + physics step of one env. With `freeze`, an env already done is left as is."""
+  _, control = KINDS[kind]
+  sn = sense(world, st)
+  c2, ctrl, att, slot, rel = control(cfg, plan, c, sn)
+  st2 = world.step(_suction(world, st, att, slot, rel), ctrl)
+  c2 = c2.replace(done=c2.done | sn.bad, failed=c2.failed | sn.bad)
+  if not freeze:
+    return st2, c2
+  on = _live(cfg, c)
+  return _merge(st2, st, ~on), jax.tree_util.tree_map(lambda a, b: jnp.where(on, a, b), c2, c)
+
+
+def _finish(world, cfg, plan, state0, st, c):
+  """Resets an env whose physics went non-finite; the info. -> (WorldState, PrimitiveInfo)."""
   sn = sense(world, st)
   bad = sn.bad | (c.failed & plan.ok)  # a NaN met inside the loop: that env is reset
-  fresh = world.reset(state.layout, world_id=state.world_id)
-  st = jax.tree_util.tree_map(lambda a, b: jnp.where(bad, a, b), fresh, st)
+  fresh = world.reset(state0.layout, world_id=state0.world_id)
+  st = _merge(st, fresh, bad)
   info = PrimitiveInfo(settled=sn.speed < cfg.settle_speed, failed=c.failed | ~c.done | sn.bad,
                        grasped=c.grasped, steps=c.steps)
   return st, info
 
 
-def pick_place(world, state, action: dict, cfg: PrimitiveConfig = PrimitiveConfig()):
+def run(world, state, action: dict, kind: str = "pick_place",
+        cfg: PrimitiveConfig = PrimitiveConfig(), loop: str = "while"):
+  """One primitive on ONE env. -> (WorldState, PrimitiveInfo).
+
+  loop "while": a `lax.while_loop` that ends when the primitive does (MJX-JAX; under vmap it runs
+  until every env is done). "scan": a fixed `max_steps` scan in which a finished env stands
+  still: the form that also works inside `vmap` on MJX-Warp, whose unbatched contact buffer cannot
+  pass through a vmapped while_loop. For batches prefer `batch_run` (early exit, both backends)."""
+  if kind not in KINDS:
+    raise ValueError(f"unknown primitive {kind!r}; valid: {', '.join(KINDS)}")
+  if loop not in ("while", "scan"):
+    raise ValueError(f"unknown loop {loop!r}; valid: while, scan")
+  cfg = with_model(cfg, world.m, world.ix.arm_dof)
+  plan, c0 = _start(world, cfg, kind, state, action)
+  if loop == "while":
+    st, c = jax.lax.while_loop(lambda x: _live(cfg, x[1]),
+                               lambda x: _tick(world, cfg, kind, plan, *x, freeze=False),
+                               (state, c0))
+  else:
+    (st, c), _ = jax.lax.scan(lambda x, _: (_tick(world, cfg, kind, plan, *x, freeze=True), None),
+                              (state, c0), None, length=cfg.max_steps)
+  return _finish(world, cfg, plan, state, st, c)
+
+
+def batch_run(world, states, actions: dict, kind: str = "pick_place",
+              cfg: PrimitiveConfig = PrimitiveConfig()):
+  """One primitive on a batch of envs (leading axis N): a `lax.while_loop` over a vmapped step
+  that stops when every env is done; finished envs stand still. Works on MJX-JAX and MJX-Warp.
+  -> (WorldState [N], PrimitiveInfo [N])."""
+  if kind not in KINDS:
+    raise ValueError(f"unknown primitive {kind!r}; valid: {', '.join(KINDS)}")
+  cfg = with_model(cfg, world.m, world.ix.arm_dof)
+  plan, c0 = jax.vmap(lambda s, a: _start(world, cfg, kind, s, a))(states, actions)
+  tick = jax.vmap(lambda p, s, c: _tick(world, cfg, kind, p, s, c, freeze=True))
+  st, c = jax.lax.while_loop(lambda x: jnp.any(_live(cfg, x[1])), lambda x: tick(plan, *x),
+                             (states, c0))
+  return jax.vmap(lambda p, s0, s, cc: _finish(world, cfg, p, s0, s, cc))(plan, states, st, c)
+
+
+def pick_place(world, state, action: dict, cfg: PrimitiveConfig = PrimitiveConfig(),
+               loop: str = "while"):
   """Suction pick at pose0 and place at pose1 (§1.6). One env -> (WorldState, PrimitiveInfo)."""
-  return _run(world, cfg, state, plan_pick_place, control_pick_place, action)
+  return run(world, state, action, "pick_place", cfg, loop)
 
 
-def push(world, state, action: dict, cfg: PrimitiveConfig = PrimitiveConfig()):
+def push(world, state, action: dict, cfg: PrimitiveConfig = PrimitiveConfig(), loop: str = "while"):
   """Spatula push from pose0 to pose1 (§1.6). One env -> (WorldState, PrimitiveInfo)."""
-  return _run(world, cfg, state, plan_push, control_push, action)
+  return run(world, state, action, "push", cfg, loop)
