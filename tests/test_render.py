@@ -139,3 +139,41 @@ def test_bad_mode_and_warp_without_warp_impl(world, renderer):
     renderer.render_one(random_layout(0), mode="depth")
   with pytest.raises(R.RenderError, match="impl='warp'"):
     R.WarpRenderer(world, num_envs=2)
+
+
+SEG_AGREE = 0.995  # fraction of pixels with the same segmentation id, warp vs CPU (EGL)
+RGB_MAD = 6.0  # mean |warp - cpu| over RGB pixels, of 255 (the shading models differ slightly)
+
+
+@pytest.mark.parametrize("mode", ["obs", "object"])
+def test_warp_renderer_matches_cpu_renderer(mode):
+  """MJX-Warp's batch renderer (its kernels also run on the CPU) against MuJoCo's OpenGL one on
+  the same heterogeneous states: the same segmentation, nearly the same colours."""
+  n = 3
+  world = _warp_world(n)
+  states = world.batch_reset(stack([random_layout(20 + i, num_objects=4 + i) for i in range(n)]))
+  wr = R.WarpRenderer(world, num_envs=n)
+  render = jax.jit(lambda s: wr.render(s, mode))
+  got = jax.device_get(render(states))
+  again = jax.device_get(render(states))
+  with R.CpuRenderer(world) as cpu:
+    ref = cpu.render(states, mode)
+  for cam in R.CAMERAS:
+    assert got["rgb"][cam].shape == (n, 128, 256, 3) and got["rgb"][cam].dtype == np.uint8
+    assert got["segm"][cam].shape == (n, 128, 256) and got["segm"][cam].dtype == np.uint8
+    np.testing.assert_array_equal(got["rgb"][cam], again["rgb"][cam])
+    agree = (got["segm"][cam] == ref["segm"][cam]).mean()
+    assert agree >= SEG_AGREE, (cam, agree)
+    mad = np.abs(got["rgb"][cam].astype(float) - ref["rgb"][cam]).mean()
+    assert mad <= RGB_MAD, (cam, mad)
+    objs = set(np.unique(got["segm"][cam]).tolist()) - {L.SEG_PLANE, L.SEG_TABLE, L.SEG_EMPTY}
+    assert len(objs) >= 4  # objects are drawn, not only the table
+
+
+_WARP = {}
+
+
+def _warp_world(n):
+  if n not in _WARP:
+    _WARP[n] = World(WorldConfig(impl="warp", num_envs=n))
+  return _WARP[n]

@@ -1,7 +1,8 @@
-"""World (MJX impl='jax'): MJX vs MuJoCo C, no recompilation, fixed objects, suction hook, queries.
+"""World, on both MJX impls (jax, and warp: its kernels run on the CPU too): MJX vs MuJoCo C, no
+recompilation, fixed objects, suction hook, queries.
 
-One 4-slot world and one batch size (2) so that reset and a 10-step program compile once per
-session (the persistent cache in tests/conftest.py makes reruns fast).
+One 4-slot world per impl and one batch size (2) so that reset and a 10-step program compile once
+per session (the persistent cache in tests/conftest.py makes reruns fast).
 """
 import numpy as np
 import jax
@@ -38,9 +39,9 @@ def _stack(*lays):
   return jax.tree.map(lambda *x: jnp.stack(x), *lays)
 
 
-@pytest.fixture(scope="module")
-def world():
-  return World(WorldConfig(num_slots=SLOTS))
+@pytest.fixture(scope="module", params=["jax", "warp"])
+def world(request):
+  return World(WorldConfig(num_slots=SLOTS, impl=request.param, num_envs=2))
 
 
 @pytest.fixture(scope="module")
@@ -112,7 +113,7 @@ def test_fixed_and_empty_slots_hold_their_pose(world, fns):
   # settle (spec 1.6): steps until movable objects are slower than 5 mm/s.
   falling = world.batch_step(s0, s0.data.ctrl, NSTEP)
   assert np.asarray(fns["speed"](falling)).min() > 0.1  # dropped objects in both envs
-  settled, n = jax.jit(jax.vmap(lambda st: world.settle(st, max_steps=400)))(falling)
+  settled, n = world.batch_settle(falling, 400)
   assert (np.asarray(n) < 400).all() and (np.asarray(fns["speed"](settled)) < 5e-3).all()
 
 

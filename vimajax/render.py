@@ -163,9 +163,8 @@ class WarpRenderer:
         enabled_geom_groups=[scene.GROUP_STATIC, scene.GROUP_OBJECT],
         cam_active=list(CAMERAS), background_color=(1.0, 1.0, 1.0, 1.0), enable_specular=False)
     self._lut = jnp.asarray(np.append(world.ix.geom_seg, np.uint8(L.SEG_EMPTY)))
-    ids = {c: mujoco.mj_name2id(world.m, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in CAMERAS}
-    order = sorted(ids.values())  # the context lists active cameras in model order
-    self._cam_index = {c: order.index(i) for c, i in ids.items()}
+    # The context lists the active cameras in the order cam_active names them.
+    self._cam_index = {c: i for i, c in enumerate(CAMERAS)}
 
   def render(self, states: WorldState, mode: str = "obs") -> dict:
     """Batched states [num_envs] -> same dict as CpuRenderer.render, as jax arrays."""

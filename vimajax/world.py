@@ -221,8 +221,10 @@ class World:
     state = WorldState(data=d, layout=layout, hold_qpos=hold, held=jnp.asarray(-1, jnp.int32),
                        held_rel=jnp.array([0.0, 0, 0, 1, 0, 0, 0]),
                        world_id=jnp.asarray(world_id, jnp.int32))
-    # Kinematics only (poses, sites, camera frames): contacts appear after the first step.
-    return state.replace(data=mjx.kinematics(self.model(state), d))
+    # MJX-JAX: kinematics only (poses, sites): contacts appear after the first step. MJX-Warp has
+    # no separate camlight, and its batch renderer reads the camera frames: a full forward pass.
+    fwd = mjx.kinematics if self.config.impl == "jax" else mjx.forward
+    return state.replace(data=fwd(self.model(state), d))
 
   def step(self, state: WorldState, ctrl: jnp.ndarray | None = None, nstep: int = 1) -> WorldState:
     """Advances `nstep` physics steps of 1/240 s with arm joint targets `ctrl` [6]."""
@@ -243,7 +245,8 @@ class World:
   def settle(self, state: WorldState, max_steps: int = 1000, tol: float = 5e-3,
              chunk: int = 10) -> tuple[WorldState, jnp.ndarray]:
     """Steps (arm ctrl unchanged) until every movable object is slower than `tol` m/s, in chunks
-    of `chunk` steps, at most `max_steps` (spec 1.6 settle). Returns (state, steps taken)."""
+    of `chunk` steps, at most `max_steps` (spec 1.6 settle). Returns (state, steps taken).
+    Under vmap on MJX-Warp use `batch_settle` instead (see there)."""
     def cond(c):
       s, n = c
       return (n < max_steps) & (self.max_object_speed(s) >= tol)
@@ -253,6 +256,15 @@ class World:
       return self.step(s, None, chunk), n + chunk
 
     return jax.lax.while_loop(cond, body, (state, jnp.asarray(0, jnp.int32)))
+
+  def merge(self, take: jnp.ndarray, other: WorldState, base: WorldState) -> WorldState:
+    """Per-env select of two states of ONE env: `other` where `take`, else `base`. Data merges by
+    `Data.where`, which keeps `base`'s MJX-Warp contact buffer (one unbatched buffer for all
+    worlds): a plain tree map of `jnp.where` would broadcast it and break the next Warp call."""
+    pick = lambda a, b: jnp.where(take, a, b)
+    rest = {f.name: jax.tree.map(pick, getattr(other, f.name), getattr(base, f.name))
+            for f in dataclasses.fields(WorldState) if f.name != "data"}
+    return base.replace(data=base.data.where(take, other.data), **rest)
 
   def arm_qpos(self, state: WorldState) -> jnp.ndarray:
     """float [6]: the UR5 joint angles (shoulder_pan ... wrist_3)."""
@@ -338,6 +350,26 @@ class World:
       n = layouts.obj_type.shape[0]
       return jax.vmap(lambda l, i: self.reset(l, world_id=i))(layouts, jnp.arange(n))
     return jax.jit(f)
+
+  @functools.cached_property
+  def batch_settle(self):
+    """jit: `settle` on a batch [N], as ONE while_loop over a vmapped chunk that stops when every
+    env has settled; settled envs stand still. Works on MJX-JAX and MJX-Warp (whose unbatched
+    contact buffer cannot pass through a vmapped per-env while_loop).
+    (states [N], max_steps, tol, chunk static) -> (states [N], steps int32 [N])."""
+    def f(states, max_steps=1000, tol=5e-3, chunk=10):
+      speed = jax.vmap(self.max_object_speed)
+      live = lambda s, n: (n < max_steps) & (speed(s) >= tol)
+
+      def body(c):
+        s, n = c
+        on = live(s, n)
+        s2 = jax.vmap(lambda a: self.step(a, None, chunk))(s)
+        return jax.vmap(self.merge)(on, s2, s), n + jnp.where(on, chunk, 0)
+
+      n0 = jnp.zeros(states.held.shape, jnp.int32)
+      return jax.lax.while_loop(lambda c: jnp.any(live(*c)), body, (states, n0))
+    return jax.jit(f, static_argnums=(1, 2, 3))
 
   @functools.cached_property
   def batch_step(self):
