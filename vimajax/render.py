@@ -149,7 +149,9 @@ class CpuRenderer:
 class WarpRenderer:
   """Batch renderer on the GPU through MJX-Warp. `render(states)` is jittable.
 
-  The render context fixes the number of worlds: `num_envs` must equal the batch size.
+  The render context fixes the number of worlds: `num_envs` must equal the batch size. Its
+  buffers are freed when this object is: keep it alive until the frames it renders are ready
+  (a temporary `jax.jit(WarpRenderer(...).render)(s)` fails with an FFI KeyError).
   """
 
   def __init__(self, world: World, num_envs: int, height: int = HEIGHT, width: int = WIDTH):

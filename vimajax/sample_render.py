@@ -70,25 +70,39 @@ def seg_to_rgb(seg: np.ndarray) -> np.ndarray:
   return pal[seg]
 
 
-def main(out: str = "docs/images", num_envs: int = 4, seed: int = 0, settle: int = 0) -> list[str]:
-  """Renders `num_envs` random envs; returns the written paths. settle > 0 steps MJX first."""
+RENDERERS = ("cpu", "warp")
+
+
+def main(out: str = "docs/images", num_envs: int = 4, seed: int = 0, settle: int = 0,
+         renderer: str = "cpu") -> list[str]:
+  """Renders `num_envs` random envs; returns the written paths. settle > 0 steps MJX first.
+  renderer "cpu": MuJoCo's OpenGL renderer on the MJX-JAX world; "warp": MJX-Warp physics and its
+  batch renderer (file names get a `_warp` suffix)."""
   from PIL import Image
-  from vimajax.render import CpuRenderer
-  from vimajax.world import World
-  world = World()
+  from vimajax.render import CpuRenderer, WarpRenderer
+  from vimajax.world import World, WorldConfig
+  if renderer not in RENDERERS:
+    raise ValueError(f"unknown renderer {renderer!r}; valid: {', '.join(RENDERERS)}")
+  world = World(WorldConfig(impl="jax" if renderer == "cpu" else "warp", num_envs=num_envs))
   lays = stack([random_layout(seed * 1000 + i, num_objects=4 + i % 5) for i in range(num_envs)])
   target = lays
+  if settle > 0 or renderer == "warp":
+    target = world.batch_reset(lays)
   if settle > 0:
-    state = world.batch_reset(lays)
-    target = world.batch_step(state, state.data.ctrl, settle)
-  with CpuRenderer(world) as r:
-    obs = r.render(target)
+    target = world.batch_step(target, target.data.ctrl, settle)
+  if renderer == "warp":
+    wr = WarpRenderer(world, num_envs)  # keep it alive until the frames are back: its render
+    obs = jax.device_get(jax.jit(wr.render)(target))  # context's buffers go with it
+  else:
+    with CpuRenderer(world) as r:
+      obs = r.render(target)
+  suffix = "" if renderer == "cpu" else "_" + renderer
   os.makedirs(out, exist_ok=True)
   paths = []
   for i in range(num_envs):
     for cam in ("front", "top"):
       img = np.concatenate([obs["rgb"][cam][i], seg_to_rgb(obs["segm"][cam][i])], axis=0)
-      p = os.path.join(out, f"world_env{i}_{cam}.png")
+      p = os.path.join(out, f"world_env{i}_{cam}{suffix}.png")
       Image.fromarray(img).save(p)
       paths.append(p)
   return paths
@@ -100,6 +114,7 @@ if __name__ == "__main__":
   ap.add_argument("--num-envs", type=int, default=4)
   ap.add_argument("--seed", type=int, default=0)
   ap.add_argument("--settle", type=int, default=0, help="MJX physics steps before rendering")
+  ap.add_argument("--renderer", default="cpu", choices=RENDERERS)
   a = ap.parse_args()
-  for p in main(a.out, a.num_envs, a.seed, a.settle):
+  for p in main(a.out, a.num_envs, a.seed, a.settle, a.renderer):
     print(p)

@@ -1,0 +1,52 @@
+#!/usr/bin/env bash
+# The GPU measurements, in named stages, for one lease of the device machine (see BENCHMARKS.md).
+#
+#   source .whl/install-wheels.sh && bash benchmarks/gpu_suite.sh world prim
+#
+# Each stage runs under its own time limit and appends its output to $OUT/log.txt; after each
+# stage benchmarks/results.csv is copied to $OUT and the small artifacts (tables, curves) are
+# packed into $OUT/artifacts.tar.gz, so whatever finished comes back even if the machine is taken
+# back mid-call. Stage limits are in seconds and can be overridden: LIMIT_world=200 bash ...
+set -u
+OUT=${OUT:-/tmp/out}
+ART=${ART:-/tmp/artifacts}
+mkdir -p "$OUT" "$ART"
+export MJX_WARP_ENABLED=true MUJOCO_GL=egl PYTHONUNBUFFERED=1
+export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.6}  # room for Warp's own buffers
+export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
+
+stage_env() {
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
+  python3 -c "import jax, mujoco, warp; print(jax.__version__, jax.devices(), mujoco.__version__, warp.__version__)"
+}
+stage_world() {
+  python3 -m vimajax.sample_render --renderer warp --out "$ART/images" --num-envs 4 --settle 60
+  python3 -m benchmarks.world --backend warp --num-envs "${WORLD_ENVS:-1024,4096,16384}" --render warp
+}
+stage_prim() {
+  python3 -m benchmarks.primitives --backend warp --num-envs "${PRIM_ENVS:-4096}" \
+    --trials "${PRIM_TRIALS:-1000}" --max-seconds "${PRIM_SECONDS:-150}"
+}
+stage_model() { python3 -m benchmarks.model --sizes "${MODEL_SIZES:-20M,92M,200M}" --batch 128; }
+stage_train() { python3 -m benchmarks.train --sizes "${TRAIN_SIZES:-2M,20M,200M}" --batch 128; }
+
+declare -A LIMIT=([env]=60 [world]=240 [prim]=200 [model]=150 [train]=180)
+
+pack() {
+  cp benchmarks/results.csv "$OUT/results.csv" 2>/dev/null
+  tar -czf "$OUT/artifacts.tar.gz" -C "$ART" . 2>/dev/null
+}
+
+for s in "$@"; do
+  if ! declare -F "stage_$s" >/dev/null; then
+    echo "unknown stage $s; valid: env world prim model train" | tee -a "$OUT/log.txt"; continue
+  fi
+  lim_var="LIMIT_$s"; lim=${!lim_var:-${LIMIT[$s]:-300}}
+  echo "=== $s (limit ${lim}s) $(date -u +%T)" | tee -a "$OUT/log.txt"
+  t0=$SECONDS
+  export -f "stage_$s"
+  timeout -k 10 "$lim" bash -c "stage_$s" 2>&1 | grep --line-buffered -v '^Module .* took' | tee -a "$OUT/log.txt"
+  rc=${PIPESTATUS[0]}
+  echo "=== $s done rc=$rc in $((SECONDS - t0)) s" | tee -a "$OUT/log.txt"
+  pack
+done
