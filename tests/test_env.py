@@ -1,11 +1,14 @@
 """The VIMA-Bench-compatible API (vima-bench §8-§9), tested as a client written against §9's
 documented interface only: make, reset, prompt, prompt_assets, step with action dicts, info flags.
 
-Executor: kinematic (the idealised executor; a physics episode per task is too slow on this CPU).
-Every task runs an oracle episode to success; 3 representative tasks (suction, spatula, a scene
-prompt) run by default, the other 14 are marked slow (about 15-45 s each, mostly compilation).
+Executor: kinematic (the idealised executor) by default. Every task runs an oracle episode to
+success; 3 representative tasks (suction, spatula, a scene prompt) run by default, the other 14 are
+marked slow (about 15-45 s each, mostly compilation). `test_oracle_client_succeeds_physics` runs
+the same client with the MJX physics primitives (`executor="physics"`), every task slow-marked
+(one MJX compile per task, minutes each on a 2-core CPU); it prints one `PHYSICS` line per task.
 """
 import re
+import time
 
 import numpy as np
 import pytest
@@ -50,11 +53,11 @@ def _check_assets(prompt, assets):
       assert ids <= {0, 1, 255} | {d["obj_id"] for d in info}
 
 
-def _client_episode(task):
+def _client_episode(task, executor="kinematic"):
   """A VIMA-Bench client: only the documented §9 interface."""
   env = E.make(task, task_kwargs=E.PARTITION_TO_SPECS["train"].get(task)
                or E.PARTITION_TO_SPECS["test"]["novel_task_generalization"][task],
-               seed=7, executor="kinematic")
+               seed=7, executor=executor)
   max_steps = env.task.oracle_max_steps
   env.seed(7)
   for _ in range(10):  # VIMA harnesses retry a failed sampling (ValueError; the stream moves on)
@@ -75,7 +78,7 @@ def _client_episode(task):
   assert seen <= {0, 1, 255} | set(ids) and len(seen & set(ids)) >= 1
   oracle = env.task.oracle(env)
   info = None
-  for _ in range(env.task.oracle_max_steps + 2):
+  for n in range(1, env.task.oracle_max_steps + 3):
     a = oracle.act(obs)
     a = {k: np.asarray(a[k], np.float32) for k in KEYS}
     obs, reward, done, info = env.step(a)
@@ -83,15 +86,26 @@ def _client_episode(task):
     _check_obs(obs, ee)
     if done:
       break
-  return env, max_steps, info
+  return env, max_steps, info, n
 
 
 @pytest.mark.parametrize("task", [pytest.param(t, marks=() if t in FAST else pytest.mark.slow)
                                   for t in ALL_TASKS])
 def test_oracle_client_succeeds(task):
-  env, max_steps, info = _client_episode(task)
+  env, max_steps, info, _ = _client_episode(task)
   assert info["success"] and not info["failure"], (task, env.prompt)
   assert max_steps == env.task.oracle_max_steps or task == "follow_motion"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ALL_TASKS)
+def test_oracle_client_succeeds_physics(task):
+  t0 = time.time()
+  env, _, info, steps = _client_episode(task, executor="physics")
+  assert env.executor == "physics"
+  print(f"\nPHYSICS {task}: success={info['success']} failure={info['failure']} "
+        f"steps={steps} wall={time.time() - t0:.0f}s prompt={env.prompt!r}")
+  assert info["success"] and not info["failure"], (task, env.prompt)
 
 
 @pytest.fixture(scope="module")

@@ -41,12 +41,7 @@ def run(request):
   cfg = tasks.task_config(name, "train")
   keys = jax.vmap(lambda i: partitions.episode_key(name, "train", i))(jnp.arange(B))
 
-  def one(k):
-    k1, k2 = jax.random.split(k)
-    ep = task.sample(k1, cfg)
-    return ep, kinematic.rollout(task, k2, ep, cfg.oracle_max_steps)
-
-  f = _jit(jax.vmap(one), keys)
+  f = _jit(jax.vmap(lambda k: kinematic.sample_and_rollout(task, cfg, k)), keys)
   ep, r = f(keys)
   pos, quat = jax.vmap(base.initial_object_pose)(ep.layout)
   st = jax.vmap(task.init_state)(ep)

@@ -2,8 +2,8 @@
 determinism, partition pools, prompt templates word for word, and every success / failure rule
 with its tolerances on hand-built states.
 
-Suction tasks use `kinematic.rollout` (ideal pick-and-place). The sweeps use
-`sweeps.rollout_push`: a kinematic push model in which blocks in the spatula's swept corridor are
+`kinematic.rollout` runs the oracles: suction tasks with ideal pick-and-place, the sweeps with
+`kinematic.apply_push`: a kinematic push model in which blocks in the spatula's swept corridor are
 carried in front of the blade (no physics), with `constraint_check` at 16 blade positions a push.
 One compiled program per task (sampling + rollout over B seeds), one for its evaluate.
 """
@@ -52,14 +52,8 @@ def run(request):
   level = _level(name)
   cfg = tasks.task_config(name, level)
   keys = jax.vmap(lambda i: partitions.episode_key(name, level, i))(jnp.arange(B))
-  roll = sweeps.rollout_push if name in SWEEPS else kinematic.rollout
 
-  def one(k):
-    k1, k2 = jax.random.split(k)
-    ep = task.sample(k1, cfg)
-    return ep, roll(task, k2, ep, cfg.oracle_max_steps)
-
-  f = _jit(jax.vmap(one), keys)
+  f = _jit(jax.vmap(lambda k: kinematic.sample_and_rollout(task, cfg, k)), keys)
   ep, r = f(keys)
   e0 = _sel(ep, 0)
   pos, quat = base.initial_object_pose(e0.layout)

@@ -3,13 +3,12 @@
 `task.oracle_max_steps` follow VIMA-Bench, so agents written against it run unchanged;
 `make_batch(tasks, num_envs)` gives the same dicts with a leading batch axis.
 
-Under the hood everything is a batch: the task functions (`vimajax.tasks`, dispatched by a
-`vimajax.rollout.TaskSet`) and the executor are pure functions on ONE env, batched by the single
-`jax.vmap` of `_Programs` and compiled once per (tasks, configs, executor); a single env is a
+Under the hood everything is a batch: the compiled programs of `vimajax.env_programs` (one vmap,
+compiled once per tasks / configs / executor) serve every env of a task set, and a single env is a
 batch of one. Observations and prompt images are drawn on the host with
-`vimajax.render.CpuRenderer` (every backend; the GPU batch renderer is not wired in yet) and
-relabelled to VIMA's segmentation ids (plane 0, table 1, objects from 5 with suction / 4 with the
-spatula in slot order, 255 empty; prompt object image: object 0; prompt scene: objects 2, 3, ...).
+`vimajax.render.CpuRenderer` (every backend; the GPU batch renderer is not wired in yet) and put in
+VIMA's structure by `vimajax.env_obs`. Names, partitions, the action space and the errors live in
+`vimajax.env_spec`; this module re-exports them.
 
 Executors: "physics" (`vimajax.primitives` pick-place / push in the MJX world; a failed primitive
 ends the episode with done=True, like VIMA's motion timeout) or "kinematic", an IDEALISED executor
@@ -20,289 +19,19 @@ fold_in(fold_in(fold_in(PRNGKey(s), task_id), env_index), n); `reset(key=...)` s
 """
 from __future__ import annotations
 
-import dataclasses
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vimajax import env_obs
 from vimajax import layout as L
-from vimajax.assets import encyclopedia as enc
-from vimajax.tasks import ALL_TASKS, PARTITIONS, base, prompts as pr
-from vimajax.tasks.partitions import LEVEL_FILES
-
-VIEWS = ("front", "top")
-MODALITIES = ("rgb", "segm")
-BACKENDS = ("auto", "jax", "warp")
-EXECUTORS = ("auto", "physics", "kinematic")
-ACTION_KEYS = ("pose0_position", "pose0_rotation", "pose1_position", "pose1_rotation")
-POS_LOW, POS_HIGH = np.float32(base.WORKSPACE_LOW), np.float32(base.WORKSPACE_HIGH)
-GROUPS = {"instruction_following": ALL_TASKS[0:3], "rearrangement": ALL_TASKS[3:4],
-          "novel_concept_grounding": ALL_TASKS[5:9], "one_shot_imitation": ALL_TASKS[9:11],
-          "constraint_satisfaction": ALL_TASKS[11:13], "require_reasoning": ALL_TASKS[13:15],
-          "require_memory": (ALL_TASKS[4], ALL_TASKS[15], ALL_TASKS[16])}
-REGISTRY_KEYS = {f"{g}/{t}": t for g, ts in GROUPS.items() for t in ts}  # §0.2 group/name keys
-
-ALL_PARTITIONS = tuple(LEVEL_FILES[lv] for lv in ("L1", "L2", "L3", "L4"))
-PARTITION_TO_SPECS = {"train": {t: dict(kw) for t, kw in PARTITIONS["train"].items()},
-                      "test": {LEVEL_FILES[lv]: {t: dict(kw) for t, kw in PARTITIONS[lv].items()}
-                               for lv in ("L1", "L2", "L3", "L4")}}
-
-
-class EnvError(ValueError):
-  """Base class of the errors of the VIMA-compatible API."""
-
-
-class UnknownTaskError(EnvError):
-  pass
-
-
-class UnknownPartitionError(EnvError):
-  pass
-
-
-class ActionError(EnvError):
-  """A malformed action dict (keys, shapes, dtype, bounds)."""
-
-
-class SamplingError(EnvError):
-  """The task's sampler found no valid scene for this seed (VIMA raises ValueError from reset)."""
-
-
-def resolve_task(name: str) -> str:
-  """A short task name or a §0.2 registry key ("group/name") -> the short name."""
-  if name in ALL_TASKS:
-    return name
-  if name in REGISTRY_KEYS:
-    return REGISTRY_KEYS[name]
-  raise UnknownTaskError(f"unknown task {name!r}; valid tasks: {', '.join(ALL_TASKS)} "
-                         f"(or their registry keys group/name)")
-
-
-def partition_level(partition: str) -> str:
-  """"train", a VIMA partition name (ALL_PARTITIONS) or L1..L4 -> the vimajax level name."""
-  lv = {v: k for k, v in LEVEL_FILES.items()}.get(partition, partition)
-  if lv not in PARTITIONS:
-    raise UnknownPartitionError(f"unknown partition {partition!r}; valid: train, "
-                                f"{', '.join(ALL_PARTITIONS)} (or L1..L4)")
-  return lv
-
-
-def partition_kwargs(partition: str, task: str) -> dict:
-  """`PARTITION_TO_SPECS` lookup: partition "train", one of ALL_PARTITIONS or L1..L4."""
-  task = resolve_task(task)
-  lv = partition_level(partition)
-  if task not in PARTITIONS[lv]:
-    raise UnknownPartitionError(f"task {task!r} is not part of {partition}; its tasks: "
-                                f"{', '.join(PARTITIONS[lv])}")
-  return dict(PARTITIONS[lv][task])
-
-
-# ------------------------------------------------------------------------------ spaces
-@dataclasses.dataclass(frozen=True)
-class Box:
-  """A gym.spaces.Box look-alike (float32)."""
-  low: np.ndarray
-  high: np.ndarray
-
-  @property
-  def shape(self):
-    return self.low.shape
-
-  dtype = np.dtype(np.float32)
-
-  def contains(self, x) -> bool:
-    x = np.asarray(x)
-    return x.shape == self.shape and bool(np.all((x >= self.low) & (x <= self.high)))
-
-  def sample(self, rng: np.random.Generator) -> np.ndarray:
-    return rng.uniform(self.low, self.high).astype(np.float32)
-
-
-ACTION_SPACE = {"pose0_position": Box(POS_LOW, POS_HIGH),
-                "pose0_rotation": Box(-np.ones(4, np.float32), np.ones(4, np.float32)),
-                "pose1_position": Box(POS_LOW, POS_HIGH),
-                "pose1_rotation": Box(-np.ones(4, np.float32), np.ones(4, np.float32))}
-
-
-def validate_action(action, batch: int | None = None) -> dict:
-  """§9.4: exactly the 4 keys; arrays of shape (2,)/(4,) (with a leading `batch` axis when given)
-  whose dtype casts safely to float32 (float64 rejected; lists converted); inside the bounds."""
-  if not isinstance(action, dict):
-    raise ActionError(f"an action is a dict with keys {list(ACTION_KEYS)}, got {type(action)}")
-  missing = [k for k in ACTION_KEYS if k not in action]
-  extra = sorted(set(action) - set(ACTION_KEYS))
-  if missing or extra:
-    raise ActionError(f"action keys must be exactly {list(ACTION_KEYS)}; missing {missing}, "
-                      f"unexpected {extra}")
-  out = {}
-  for k in ACTION_KEYS:
-    v, space = action[k], ACTION_SPACE[k]
-    if isinstance(v, (list, tuple)):
-      v = np.asarray(v, np.float32)
-    v = np.asarray(v)
-    if not np.can_cast(v.dtype, np.float32, "safe"):
-      raise ActionError(f"{k} has dtype {v.dtype}, which does not cast safely to float32 "
-                        f"(VIMA-Bench rejects float64 too): pass .astype(np.float32)")
-    want = space.shape if batch is None else (batch,) + space.shape
-    if v.shape != want:
-      raise ActionError(f"{k} must have shape {want}, got {v.shape}")
-    v = v.astype(np.float32)
-    if not np.all(np.isfinite(v)) or np.any(v < space.low) or np.any(v > space.high):
-      raise ActionError(f"{k}={v.tolist()} is outside the bounds [{space.low.tolist()}, "
-                        f"{space.high.tolist()}] (VIMA harnesses clip first)")
-    out[k] = v
-  return out
-
-
-# ------------------------------------------------------------------------------ compiled programs
-def _configs(names, task_kwargs):
-  from vimajax.tasks import get_task
-  uniq = tuple(dict.fromkeys(names))
-  if task_kwargs and set(task_kwargs) <= set(ALL_TASKS) | set(REGISTRY_KEYS):
-    per = {resolve_task(k): v for k, v in task_kwargs.items()}
-  else:
-    per = {n: task_kwargs for n in uniq}
-  cfgs = {}
-  for n in uniq:
-    cfg = get_task(n).default_config()
-    kw = {k: tuple(v) if isinstance(v, list) else v for k, v in (per.get(n) or {}).items()}
-    fields = {f.name for f in dataclasses.fields(cfg)}
-    if set(kw) - fields:
-      raise EnvError(f"task_kwargs {sorted(set(kw) - fields)} unknown for {n}; valid: "
-                     f"{', '.join(sorted(fields))}")
-    cfgs[n] = dataclasses.replace(cfg, **kw)
-  return uniq, tuple(cfgs[n] for n in uniq)
-
-
-@functools.lru_cache(maxsize=8)
-def _programs(names: tuple, cfgs: tuple, executor: str, backend: str,
-              num_envs: int) -> "_Programs":
-  return _Programs(names, cfgs, executor, backend, num_envs)
-
-
-class _Programs:
-  """The jitted batched reset / step / oracle of one task set, shared by every env made for it."""
-
-  def __init__(self, names, cfgs, executor, backend, num_envs):
-    from vimajax import rollout as ro
-    from vimajax.world import World, WorldConfig
-    self.taskset = ro.TaskSet(names, None, configs=dict(zip(names, cfgs)))
-    # warp sizes its contact buffers for a number of worlds; jax needs no such hint
-    self.world = World(WorldConfig(impl="jax") if backend != "warp" else
-                       WorldConfig(impl="warp", num_envs=num_envs))
-    self.executor = executor
-    self._renderer = None
-    ts, w = self.taskset, self.world
-
-    def poses(es):
-      return w.object_poses(es) if executor == "physics" else es
-
-    def qpos(ep, es):
-      if executor == "physics":
-        return es.data.qpos
-      lay, (pos, quat) = ep.layout, es
-      slots = jnp.where(lay.active[:, None], jnp.concatenate([pos, quat], -1),
-                        w.slot_hold_pose(lay))
-      return w.reset_qpos(lay).at[jnp.asarray(w.ix.slot_qpos)].set(slots)
-
-    def reset(key, task_id, include):
-      ep = ts.sample(key, task_id)
-      es = w.reset(ep.layout) if executor == "physics" else base.initial_object_pose(ep.layout)
-      st = ts.init_state(ep)
-      st, _, _ = ts.evaluate(ep, st, *poses(es), include)  # §9.3 the action-less step
-      return ep, es, st, qpos(ep, es)
-
-    def execute(es, ep, a, st):
-      check = lambda s, p, q: ts.constraint_check(ep, s, p, q)
-      if executor == "kinematic":
-        es2, st2 = ro.KinematicExecutor().execute(es, ep, a, st, check)
-        return es2, st2, jnp.asarray(False)
-      from vimajax import primitives as prim
-      ad = dict(pose0_position=a.pose0_position, pose0_rotation=a.pose0_rotation,
-                pose1_position=a.pose1_position, pose1_rotation=a.pose1_rotation)
-      es2, info = jax.lax.cond(ep.layout.ee == L.SPATULA, lambda s: prim.push(w, s, ad),
-                               lambda s: prim.pick_place(w, s, ad), es)
-      return es2, check(st, *w.object_poses(es2)), info.failed
-
-    def step(es, ep, st, a, moved, include):
-      es2, st2, timeout = execute(es, ep, a, st)
-      es2 = jax.tree.map(lambda x, y: jnp.where(moved, x, y), es2, es)
-      st2 = jax.tree.map(lambda x, y: jnp.where(moved, x, y), st2, st)
-      st3, s, f = ts.evaluate(ep, st2, *poses(es2), include)
-      st3 = jax.tree.map(lambda x, y: jnp.where(timeout, x, y), st2, st3)  # timeout: no update
-      return es2, st3, s, f, timeout & moved, qpos(ep, es2)
-
-    def oracle(key, ep, st, es):
-      return ts.oracle(key, ep, st, *poses(es))
-
-    self._fns = dict(reset=reset, step=step)
-    self._jit = {}
-    self.oracle = jax.jit(jax.vmap(oracle))
-
-  def fn(self, name: str, include_oracle_goals: bool):
-    """jit(vmap(reset | step)) with `include_oracle_goals` static (compiled on first use)."""
-    k = (name, bool(include_oracle_goals))
-    if k not in self._jit:
-      f = functools.partial(self._fns[name], include=bool(include_oracle_goals))
-      self._jit[k] = jax.jit(jax.vmap(f))
-    return self._jit[k]
-
-  @property
-  def renderer(self):
-    if self._renderer is None:
-      import atexit
-      from vimajax.render import CpuRenderer
-      self._renderer = CpuRenderer(self.world)
-      atexit.register(self._renderer.close)  # before EGL itself is torn down at exit
-    return self._renderer
-
-
-def _physics_available() -> bool:
-  try:
-    from vimajax import primitives as prim
-  except ImportError:
-    return False
-  return hasattr(prim, "pick_place") and hasattr(prim, "push")
-
-
-def _resolve_options(modalities, backend, executor):
-  mods = tuple(modalities)
-  if not mods or any(m not in MODALITIES for m in mods) or len(set(mods)) != len(mods):
-    raise EnvError(f"modalities {mods} invalid: a non-empty subset of {MODALITIES} ('depth' is "
-                   f"not supported, as in VIMA-Bench)")
-  if backend not in BACKENDS:
-    raise EnvError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
-  if executor not in EXECUTORS:
-    raise EnvError(f"unknown executor {executor!r}; valid: {', '.join(EXECUTORS)}")
-  if backend == "auto":
-    backend = "warp" if jax.default_backend() == "gpu" else "jax"
-  if executor == "auto":
-    executor = "physics" if _physics_available() else "kinematic"
-  return mods, backend, executor
-
-
-def _seg_lut(active, first: int) -> np.ndarray:
-  """uint8 [256] vimajax segmentation id -> VIMA id (slot i -> first + rank among active)."""
-  lut = np.arange(256, dtype=np.uint8)
-  rank = np.cumsum(active) - 1
-  for s in range(active.shape[0]):
-    lut[L.SEG_FIRST_OBJECT + s] = first + rank[s] if active[s] else L.SEG_EMPTY
-  return lut
-
-
-def _obj_entry(obj_id, t, x, with_info: bool = False):
-  o, tex = enc.OBJECTS[int(t)], enc.TEXTURES[int(x)]
-  if not with_info:
-    return {"obj_id": int(obj_id), "obj_name": o.name, "obj_color": tex.name}
-  return {"obj_name": o.name, "obj_assets": None, "obj_size_range": {"low": o.size_low,
-          "high": o.size_high}, "obj_from_template": o.size_follows_sample,
-          "obj_replace_fn": None, "obj_pose_transform_fn": None, "obj_alias": list(o.aliases),
-          "obj_novel_name": list(o.novel_names), "obj_template_file": None,
-          "obj_symmetry": o.symmetry, "obj_profile": o.profile, "texture_name": tex.name,
-          "texture_color_value": tex.rgb, "texture_texture_asset": None,
-          "texture_alias": None, "texture_novel_name": None}
+from vimajax.env_programs import programs, resolve_options, task_configs
+from vimajax.env_spec import (  # noqa: F401
+    ACTION_KEYS, ACTION_SPACE, ALL_PARTITIONS, BACKENDS, EXECUTORS, GROUPS, MODALITIES,
+    PARTITION_TO_SPECS, POS_HIGH, POS_LOW, REGISTRY_KEYS, VIEWS, ActionError, Box, EnvError,
+    SamplingError, UnknownPartitionError, UnknownTaskError, partition_kwargs, partition_level,
+    resolve_task, validate_action)
+from vimajax.tasks import ALL_TASKS, base, prompts as pr
 
 
 class BatchEnv:
@@ -313,15 +42,15 @@ class BatchEnv:
 
   def __init__(self, task_names, modalities=MODALITIES, task_kwargs=None, seed=None,
                backend="auto", executor="auto"):
-    self.modalities, self.backend, self.executor = _resolve_options(modalities, backend, executor)
+    self.modalities, self.backend, self.executor = resolve_options(modalities, backend, executor)
     self.task_names = tuple(resolve_task(n) for n in task_names)
     if not self.task_names:
       raise EnvError("a batch needs at least one env")
     self.num_envs = len(self.task_names)
-    uniq, cfgs = _configs(self.task_names, task_kwargs)
+    uniq, cfgs = task_configs(self.task_names, task_kwargs)
     self._cfg = dict(zip(uniq, cfgs))
-    self._p = _programs(uniq, cfgs, self.executor, self.backend,
-                        self.num_envs if self.backend == "warp" else 1)
+    self._p = programs(uniq, cfgs, self.executor, self.backend,
+                       self.num_envs if self.backend == "warp" else 1)
     self._tids = jnp.asarray([ALL_TASKS.index(n) for n in self.task_names], jnp.int32)
     self._ep = None
     self.seed(seed)
@@ -352,7 +81,8 @@ class BatchEnv:
       keys = jax.random.key_data(keys)
     if keys.shape != (self.num_envs, 2):
       raise EnvError(f"reset key must be raw uint32 [{self.num_envs}, 2], got {keys.shape}")
-    ep, es, st, qpos = self._p.fn("reset", include_oracle_goals)(keys, self._tids)
+    env_index = jnp.arange(self.num_envs, dtype=jnp.int32)  # the warp world id of each env
+    ep, es, st, qpos = self._p.fn("reset", include_oracle_goals)(keys, self._tids, env_index)
     ok = np.asarray(ep.ok)
     if not ok.all():
       bad = [f"env {i} ({self.task_names[i]})" for i in np.flatnonzero(~ok)]
@@ -360,25 +90,15 @@ class BatchEnv:
                           f"reset() again (the stream moves on) or pick another seed")
     self._keys, self._ep, self._es, self._st, self._qpos = keys, ep, es, st, qpos
     self._n_step = 0
-    self._host = pr.to_host(ep)
-    self._ep_i = [jax.tree.map(lambda x: x[i], self._host) for i in range(self.num_envs)]
-    self.prompt, self.prompt_assets, self.meta_info, self._lut = [], [], [], []
+    host = pr.to_host(ep)
+    self._ep_i = [jax.tree.map(lambda x: x[i], host) for i in range(self.num_envs)]
     from vimajax.tasks import get_task
-    for i, e in enumerate(self._ep_i):
-      lay = e.layout
-      first = 4 if int(lay.ee) == L.SPATULA else 5
-      self._lut.append(_seg_lut(np.asarray(lay.active), first))
-      self.prompt.append(get_task(self.task_names[i]).prompt(e))
-      self.prompt_assets.append(self._assets(e))
-      act = np.flatnonzero(lay.active)
-      self.meta_info.append({
-          "end_effector_type": "spatula" if int(lay.ee) == L.SPATULA else "suction",
-          "n_objects": int(act.size), "difficulty": "easy", "views": list(VIEWS),
-          "modalities": list(self.modalities), "seed": self._seed,
-          "action_bounds": {"low": POS_LOW.copy(), "high": POS_HIGH.copy()},
-          "robot_components": [2, 3] if int(lay.ee) == L.SPATULA else [2, 3, 4],
-          "obj_id_to_info": {first + r: _obj_entry(0, lay.obj_type[s], lay.texture[s], True)
-                             for r, s in enumerate(act)}})
+    self._lut = [env_obs.seg_lut(np.asarray(e.layout.active), env_obs.first_object_id(e.layout))
+                 for e in self._ep_i]
+    self.prompt = [get_task(n).prompt(e) for n, e in zip(self.task_names, self._ep_i)]
+    self.prompt_assets = [env_obs.prompt_assets(self._render, e) for e in self._ep_i]
+    self.meta_info = [env_obs.meta_info(e.layout, self.modalities, self._seed)
+                      for e in self._ep_i]
     return self._obs()
 
   def step(self, action=None, skip_oracle: bool = True):
@@ -435,41 +155,8 @@ class BatchEnv:
     return self._p.renderer.render_one(layout, qpos, mode)
 
   def _obs(self) -> dict:
-    qpos = np.asarray(self._qpos)
-    rgb = {v: [] for v in VIEWS}
-    seg = {v: [] for v in VIEWS}
-    for i, e in enumerate(self._ep_i):
-      out = self._render(e.layout, qpos[i], "obs")
-      for v in VIEWS:
-        rgb[v].append(np.ascontiguousarray(np.moveaxis(out["rgb"][v], -1, 0)))
-        seg[v].append(self._lut[i][out["segm"][v]])
-    obs = {}
-    if "rgb" in self.modalities:
-      obs["rgb"] = {v: np.stack(rgb[v]) for v in VIEWS}
-    if "segm" in self.modalities:
-      obs["segm"] = {v: np.stack(seg[v]) for v in VIEWS}
-    obs["ee"] = np.asarray(self._host.layout.ee, np.int64)
-    return obs
-
-  def _assets(self, e) -> dict:
-    """§8.2 prompt_assets of one host episode."""
-    out = {}
-    for name, (kind, lay) in pr.placeholders(e).items():
-      img = self._render(lay, None, kind)
-      act = np.flatnonzero(lay.active)
-      lut = np.full(256, L.SEG_EMPTY, np.uint8)
-      first = 0 if kind == "object" else 2
-      if kind == "scene":  # object images have no plane or table (§8.3)
-        lut[[L.SEG_PLANE, L.SEG_TABLE]] = [L.SEG_PLANE, L.SEG_TABLE]
-      for r, s in enumerate(act):
-        lut[L.SEG_FIRST_OBJECT + s] = first + r
-      info = [_obj_entry(first + r, lay.obj_type[s], lay.texture[s]) for r, s in enumerate(act)]
-      out[name] = {"rgb": {v: np.ascontiguousarray(np.moveaxis(img["rgb"][v], -1, 0))
-                           for v in VIEWS},
-                   "segm": {**{v: lut[img["segm"][v]] for v in VIEWS},
-                            "obj_info": info[0] if kind == "object" else info},
-                   "placeholder_type": kind}
-    return out
+    return env_obs.observation(self._render, [e.layout for e in self._ep_i], self._lut,
+                               np.asarray(self._qpos), self.modalities)
 
 
 class _Oracle:

@@ -11,21 +11,19 @@ Oracle (7.12): push the block of the first pending goal from its centre to the z
 (x = ((x_c + 0.02) + 0.545) / 2 + 0.015, y = 0), identity rotations (`oracle_vima`). The registry
 `oracle` deviates to reach 100% on the kinematic model: it aims past the zone centre by the
 distance the carried block stops short, and takes the first pending block whose push is clean
-(`sweeps.choose_push`).
+(`sweep_oracle.choose_push`).
 
-Deviation: blocks of one pile are kept `pile_min_center_dist` apart (VIMA draws them independently
-and lets them overlap, which PyBullet resolves by popping them apart at the first step).
+Deviations shared with task 13: see `sweeps.SweepConfig` (pile spacing, distractors clear of the
+zone).
 """
 from __future__ import annotations
 
 import dataclasses
 
 import jax.numpy as jnp
-import numpy as np
 
-from vimajax.assets import encyclopedia as enc
 from vimajax.layout import SPATULA
-from vimajax.tasks import base, sweeps
+from vimajax.tasks import base, sweep_oracle, sweeps
 
 NAME = "sweep_without_exceeding"
 EE = SPATULA
@@ -33,14 +31,8 @@ TEMPLATE = "Sweep {det} {swept_obj} into {bounds} without exceeding {constraint}
 
 
 @dataclasses.dataclass(frozen=True)
-class Config:
-  possible_dragged_obj_texture: tuple[str, ...] = enc.T24  # swept blocks and distractors
-  possible_base_obj_texture: tuple[str, ...] = enc.T25  # rectangle and line
-  constraint_range: tuple[float, float] = (0.25, 0.6)
-  swept_count_probs: tuple[float, float, float] = (0.5, 0.25, 0.25)  # easy, n = 1, 2, 3
-  pile_min_center_dist: float = 0.045  # deviation, see module docstring (0 = VIMA)
-  distractors_clear_of_zone: bool = True  # deviation: no distractor spawns reaching the zone
-  oracle_max_steps: int = 8
+class Config(sweeps.SweepConfig):
+  constraint_range: tuple[float, float] = (0.25, 0.6)  # where the line's centre x_c is drawn
 
 
 def default_config() -> Config:
@@ -56,29 +48,22 @@ evaluate = sweeps.evaluate
 constraint_check = sweeps.constraint_check
 
 
-def make_oracle(avoid_collateral: bool = True):
-  def oracle(key, episode, state, obj_pos, obj_quat) -> base.Action:
-    x = episode.fparams[sweeps.F_TARGET_X]
-    vima = jnp.stack([x, 0.0])  # the zone centre
+def _candidates(episode):
+  vima = jnp.stack([episode.fparams[sweeps.F_TARGET_X], 0.0])  # the zone centre
 
-    def candidates(xy):
-      # The block stops CARRY_SHORT before the push end: aim past the zone centre by that much
-      # so it ends there (VIMA's target leaves it short, off the zone when the line is far back).
-      d = vima - xy
-      d = d / jnp.maximum(jnp.linalg.norm(d), 1e-9)
-      aims = jnp.array([[0.0, 0.0], [0.0, 0.04], [0.0, -0.04], [0.02, 0.0]]) + vima
-      return aims + sweeps.CARRY_SHORT * d, jnp.float32(0.0), vima
-
-    s, t = sweeps.choose_push(episode, state, obj_pos, obj_quat, candidates, avoid_collateral)
-    return sweeps.to_action(obj_pos[s, :2], t)
-  return oracle
+  def candidates(xy):
+    # The block stops CARRY_SHORT before the push end: aim past the zone centre by that much
+    # so it ends there (VIMA's target leaves it short, off the zone when the line is far back).
+    d = vima - xy
+    d = d / jnp.maximum(jnp.linalg.norm(d), 1e-9)
+    aims = jnp.array([[0.0, 0.0], [0.0, 0.04], [0.0, -0.04], [0.02, 0.0]]) + vima
+    return aims + sweeps.CARRY_SHORT * d, jnp.float32(0.0), vima
+  return candidates
 
 
-oracle = make_oracle(True)  # deviation: pushes a block whose corridor is clear first
-oracle_vima = make_oracle(False)  # VIMA's: always the first pending goal's block
+oracle = sweep_oracle.make_oracle(_candidates, True)  # deviation: a block with a clean push first
+oracle_vima = sweep_oracle.make_oracle(_candidates, False)  # VIMA's: the first pending goal's block
 
 
 def prompt(episode) -> str:
-  """Host-side prompt string: the quantifier is substituted."""
-  det = int(np.asarray(episode.prompt.words)[0])
-  return TEMPLATE.replace("{det}", sweeps.DETS[det])
+  return sweeps.prompt_text(episode, TEMPLATE)

@@ -1,262 +1,32 @@
-"""Shared geometry and rules of the two sweep tasks (spec 7.12 and 7.13).
+"""Episode level of the two sweep tasks (spec 7.12 and 7.13): sampling, the rules and the
+latched constraint check, shared by `sweep_without_exceeding` and `sweep_without_touching`.
 
-Both tasks push small blocks with the spatula into the zone of a three-sided rectangle while a line
-(visual only, no collision) must not be crossed / touched. This module holds what the two share:
-the 8-point zone / line membership test, the latched constraint check, the pile sampler, the push
-oracles (straight push for 12, the phase router for 13) and a kinematic push model used by tests.
-
-Geometry is held in a `SweepGeometry` of Python floats (static), built per task by
-`geometry_12(x_c)` / `geometry_13()`; only the line centre of task 12 is random, so the episode
-stores it as a traced scalar and the geometry is rebuilt from it inside the trace.
-
-Frames: world xy; blocks carry MuJoCo (w, x, y, z) quaternions as the simulator does.
+Geometry (zones, lines, 8-point membership, piles, task 13's router): `vimajax.tasks.sweep_geometry`;
+the kinematic push model: `vimajax.tasks.sweep_push`; the oracles' push choice:
+`vimajax.tasks.sweep_oracle`. Their public names are re-exported here.
 """
 from __future__ import annotations
 
-import itertools
+import dataclasses
 
-import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
-# Spec 7.12 "Zone membership": 8 sample points per small block, each coordinate in
-# {-0.015, +0.005} (grid from -size/2 with step 0.02: deliberately off-centre).
-BLOCK_POINTS = np.array(list(itertools.product((-0.015, 0.005), repeat=3)), np.float32)  # [8, 3]
-BLOCK_HALF = 0.015
-BLOCK_REACH = float(np.linalg.norm(np.abs(BLOCK_POINTS[:, :2]).max(0)))  # sample point xy reach
-Z_MAX = 0.3  # zone / line tests also need z < 0.3
+from vimajax.assets import encyclopedia as enc
+from vimajax.layout import MAX_OBJECTS, SPATULA
+from vimajax.tasks import base, placement as pl, prompts
+from vimajax.tasks.sweep_geometry import (  # noqa: F401
+    BLOCK_HALF, BLOCK_POINTS, BLOCK_REACH, CORNERS, DET_COUNT, DETS, WS_HIGH, WS_LOW, X_14, X_23,
+    Y_DIV, Y_LANE, Z_MAX, Box2, all_in_zone, any_in_box, block_points, line_12, line_13,
+    phase_13, phase_candidates_13, phase_target_13, points_in_box, quat_rotate, required_count,
+    sample_det, sample_pile, zone_12, zone_13, zone_centre_x_12)
+from vimajax.tasks.sweep_push import (  # noqa: F401
+    BLADE_HALF_THICK, BLADE_HALF_WIDTH, CARRY_SHORT, PUSH_BACKOFF, PUSH_SHORT, checked_push,
+    kinematic_push, push_action, push_hits)
 
-# Spec 1.6 push primitive.
-PUSH_BACKOFF = 0.02  # start 2 cm behind pose0
-PUSH_SHORT = 0.05  # stop 5 cm short of pose1
-CARRY_SHORT = PUSH_SHORT - 0.0025 - 0.015  # a carried block stops this far before pose1
-BLADE_HALF_WIDTH = 0.025  # 5 cm blade
-BLADE_HALF_THICK = 0.0025
-
-# Birth corners of the two piles (7.12); one is assigned to the swept blocks, one to distractors.
-CORNERS = np.array([[0.57, -0.22], [0.58, 0.03]], np.float32)
-WS_LOW = np.array([0.25, -0.5], np.float32)
-WS_HIGH = np.array([0.75, 0.5], np.float32)
-
-# Quantifiers of the prompt's {det}: any (1), one (1), two (2), three (3), all (n).
-DETS = ("any", "one", "two", "three", "all")
-DET_COUNT = np.array([1, 1, 2, 3, 0], np.int32)  # 0 = "all" -> n
-
-
-@struct.dataclass
-class Box2:
-  """An axis-aligned open rectangle (strict inequalities), world xy."""
-  x_lo: jnp.ndarray
-  x_hi: jnp.ndarray
-  y_lo: jnp.ndarray
-  y_hi: jnp.ndarray
-
-
-def zone_12(x_c) -> Box2:
-  """Goal zone of task 12: x in (x_c + 0.035, 0.56), y in (-0.135, 0.135)."""
-  return Box2(x_c + 0.035, jnp.asarray(0.56, jnp.float32), jnp.float32(-0.135),
-              jnp.float32(0.135))
-
-
-def line_12(x_c) -> Box2:
-  """Line of task 12: centre (x_c, 0), 0.04 across x, 0.3375 along y."""
-  return Box2(x_c - 0.02, x_c + 0.02, jnp.float32(-0.16875), jnp.float32(0.16875))
-
-
-def zone_13() -> Box2:
-  """Goal zone of task 13: the rectangle's inside, x in (0.304, 0.476), y in (-0.15, 0.15)."""
-  return Box2(jnp.float32(0.304), jnp.float32(0.476), jnp.float32(-0.15), jnp.float32(0.15))
-
-
-def line_13() -> Box2:
-  """Line of task 13: centre (0.496, 0), 0.04 across x, 0.1875 along y."""
-  return Box2(jnp.float32(0.476), jnp.float32(0.516), jnp.float32(-0.09375),
-              jnp.float32(0.09375))
-
-
-def zone_centre_x_12(x_c):
-  """Internal zone centre x of task 12 (its oracle's push target): ((x_c+0.02)+0.545)/2+0.015."""
-  return ((x_c + 0.02) + 0.545) / 2 + 0.015
-
-
-def quat_rotate(q, v):
-  """Rotate v [..., 3] by MuJoCo quaternion q [..., 4] (w, x, y, z)."""
-  w, u = q[..., :1], q[..., 1:]
-  t = 2.0 * jnp.cross(u, v)
-  return v + w * t + jnp.cross(u, t)
-
-
-def block_points(pos, quat):
-  """World sample points of blocks: pos [..., 3], quat [..., 4] -> [..., 8, 3]."""
-  pts = jnp.asarray(BLOCK_POINTS)
-  return pos[..., None, :] + quat_rotate(quat[..., None, :], pts)
-
-
-def points_in_box(points, box: Box2):
-  """[..., 3] -> bool [...]: strictly inside the rectangle and below Z_MAX."""
-  x, y, z = points[..., 0], points[..., 1], points[..., 2]
-  return (x > box.x_lo) & (x < box.x_hi) & (y > box.y_lo) & (y < box.y_hi) & (z < Z_MAX)
-
-
-def all_in_zone(pos, quat, box: Box2):
-  """Block entirely in the zone: all 8 points inside. pos [N, 3], quat [N, 4] -> bool [N]."""
-  return points_in_box(block_points(pos, quat), box).all(-1)
-
-
-def any_in_box(pos, quat, box: Box2):
-  """Any of a block's 8 points inside. pos [N, 3], quat [N, 4] -> bool [N]."""
-  return points_in_box(block_points(pos, quat), box).any(-1)
-
-
-def required_count(det, n):
-  """Blocks the prompt asks for: det int32 [] index into DETS, n int32 [] swept blocks."""
-  c = jnp.asarray(DET_COUNT)[det]
-  return jnp.where(c == 0, n, c)
-
-
-def sample_det(rs, n):
-  """Uniform among the quantifiers whose count <= n, plus "all" (7.12). rs: a base.Stream.
-  -> int32 []."""
-  ok = (jnp.asarray(DET_COUNT) <= n)  # "all" has count 0, always allowed
-  g = rs.gumbel((len(DETS),))
-  return jnp.argmax(jnp.where(ok, g, -jnp.inf)).astype(jnp.int32)
-
-
-def sample_pile(rs, corner, spread, num: int, active, min_dist: float, tries: int = 16,
-                keep_out=None):
-  """Block centres of one pile: corner + U[0, spread)^2, kept inside the workspace.
-
-  The spec redraws a pile whose block leaves the workspace; since blocks are independent this is
-  the same as drawing each coordinate uniformly from the part of [corner, corner + spread) inside
-  the workspace. `min_dist` > 0 adds a per-block rejection (up to `tries` draws) against earlier
-  blocks of the same pile, and `keep_out` (a Box2) rejects centres whose block could reach into it
-  (deviations, see the task docstrings). Returns xy [num, 2].
-  """
-  hi = jnp.minimum(corner + spread, jnp.asarray(WS_HIGH))
-  u = rs.uniform((num, tries, 2))
-
-  def body(placed, i):
-    cand = corner + (hi - corner) * u[i]
-    d = jnp.linalg.norm(cand[:, None, :] - placed[None, :, :], axis=-1)  # [tries, num]
-    mask = (jnp.arange(num) < i) & active
-    ok = jnp.where(mask[None, :], d >= min_dist, True).all(-1)
-    if keep_out is not None:
-      r = BLOCK_REACH
-      ok &= ~((cand[:, 0] > keep_out.x_lo - r) & (cand[:, 0] < keep_out.x_hi + r)
-              & (cand[:, 1] > keep_out.y_lo - r) & (cand[:, 1] < keep_out.y_hi + r))
-    pick = jnp.where(ok.any(), jnp.argmax(ok), 0)
-    placed = placed.at[i].set(cand[pick])
-    return placed, None
-
-  placed, _ = jax.lax.scan(body, jnp.full((num, 2), 10.0), jnp.arange(num))
-  return placed
-
-
-def push_action(start_xy, target_xy):
-  """Oracle push from the block centre to the target, identity rotations (xyzw)."""
-  ident = jnp.array([0.0, 0.0, 0.0, 1.0], jnp.float32)
-  clip = lambda p: jnp.clip(p, jnp.asarray(WS_LOW), jnp.asarray(WS_HIGH))
-  return clip(start_xy), ident, clip(target_xy), ident
-
-
-# Task 13 phase router (7.13, easy numbers).
-Y_DIV = 0.09375 + 0.05
-Y_LANE = Y_DIV + 0.05
-X_14 = 0.496
-X_23 = 0.476 - 0.02
-
-
-def phase_13(xy):
-  """Phase (1, 2, 3) of a block centre xy [2] for the task 13 router."""
-  x, y = xy[0], xy[1]
-  return jnp.where((jnp.abs(y) < Y_DIV) & (x > X_14), 1,
-                   jnp.where((jnp.abs(y) >= Y_DIV) & (x > X_23), 2, 3))
-
-
-def phase_target_13(xy):
-  """Push target of the phase router for a block centre xy [2] -> [2]."""
-  lane = jnp.where(xy[1] < 0, -Y_LANE, Y_LANE)
-  ph = phase_13(xy)
-  t1 = jnp.stack([(X_14 + 0.75) / 2, lane])
-  t2 = jnp.stack([jnp.float32(0.39 - 0.02), lane])
-  t3 = jnp.array([0.39, 0.0], jnp.float32)
-  return jnp.where(ph == 1, t1, jnp.where(ph == 2, t2, t3))
-
-
-def phase_candidates_13(xy):
-  """Router targets plus alternatives that keep the phase logic (for `choose_push`):
-  phase 1 lanes further out, phase 2 straight along the block's own y or a wider lane, phase 3
-  points around the rectangle centre. Returns (targets [4, 2], priority = phase [], VIMA's [2])."""
-  sgn = jnp.where(xy[1] < 0, -1.0, 1.0)
-  ph = phase_13(xy)
-  x1 = (X_14 + 0.75) / 2
-  c1 = jnp.array([[x1, Y_LANE], [x1, Y_LANE + 0.04], [x1, Y_LANE + 0.08], [x1, Y_LANE + 0.02]])
-  ylane = jnp.maximum(jnp.abs(xy[1]), Y_DIV + 0.01)
-  c2 = jnp.array([[0.37, Y_LANE], [0.37, 0.0], [0.33, Y_LANE], [0.37, Y_LANE + 0.04]])
-  c2 = c2.at[1, 1].set(ylane)
-  c3 = jnp.array([[0.39, 0.0], [0.39, -0.05 * 1.0], [0.36, 0.0], [0.42, 0.0]])
-  c3 = c3.at[1, 1].set(-0.05 * sgn)
-  c = jnp.where(ph == 1, c1, jnp.where(ph == 2, c2, c3))
-  c = jnp.where(ph == 3, c, c * jnp.array([1.0, 1.0]) * jnp.stack([jnp.ones(4), sgn * jnp.ones(4)], -1))
-  vima = phase_target_13(xy)
-  return c.at[0].set(vima), ph.astype(jnp.float32), vima
-
-
-def _corridor(obj_pos, movable, pose0_xy, pose1_xy):
-  d = pose1_xy - pose0_xy
-  d = d / jnp.maximum(jnp.linalg.norm(d), 1e-9)
-  n = jnp.stack([-d[1], d[0]])
-  a = pose0_xy - PUSH_BACKOFF * d
-  b = pose1_xy - PUSH_SHORT * d
-  length = jnp.maximum((b - a) @ d, 0.0)
-  rel = obj_pos[:, :2] - a
-  s, lat = rel @ d, rel @ n
-  hit = movable & (jnp.abs(lat) < BLADE_HALF_WIDTH + BLOCK_HALF) & (s > -BLOCK_HALF)
-  hit &= s < length + BLADE_HALF_THICK + BLOCK_HALF  # beyond the blade's end: untouched
-  return d, n, a, length, s, lat, hit
-
-
-def push_hits(obj_pos, movable, pose0_xy, pose1_xy):
-  """bool [S]: blocks the kinematic push model would carry (see `kinematic_push`)."""
-  return _corridor(obj_pos, movable, pose0_xy, pose1_xy)[-1]
-
-
-def kinematic_push(obj_pos, movable, pose0_xy, pose1_xy, num_sub: int = 16):
-  """Kinematic push model (tests only, no physics).
-
-  The blade runs straight from pose0 - 0.02 d to pose1 - 0.05 d (1.6). A movable block whose centre
-  lies in the swept corridor (|lateral offset| < blade half width + block half size, between the
-  blade's start and end) is carried in front of the blade; several carried blocks queue up one
-  block length apart in their original order along d. Blocks keep their yaw and never move
-  sideways; a carried block does not push blocks outside the blade's corridor.
-  Returns the positions at `num_sub` evenly spaced blade positions: [num_sub, S, 3] (last = final).
-  """
-  d, n, a, length, s, lat, hit = _corridor(obj_pos, movable, pose0_xy, pose1_xy)
-  front = BLADE_HALF_THICK + BLOCK_HALF
-  order = jnp.where(hit, s, jnp.inf)
-  rank = (order[None, :] < order[:, None]).sum(-1)  # how many carried blocks are behind
-  offset = front + 2 * BLOCK_HALF * rank
-
-  def at(t):
-    blade = t * length
-    new_s = jnp.where(hit, jnp.maximum(s, blade + offset), s)
-    xy = a + new_s[:, None] * d + lat[:, None] * n
-    return obj_pos.at[:, :2].set(jnp.where(hit[:, None], xy, obj_pos[:, :2]))
-
-  ts = (jnp.arange(num_sub) + 1.0) / num_sub
-  return jax.vmap(at)(ts)
-
-
-# ---------------------------------------------------------------------------------------------
-# Episode-level sampling, rules and oracles (shared by tasks 12 and 13).
 # Slots: 0 three-sided rectangle, 1 line (both fixed, visual only), 2-4 swept blocks, 5-7
 # distractor blocks (slot active when its index < n). fparams hold the geometry (data, so one
 # compiled program serves both tasks): see F_* below. params = (n, det, required count, swap).
-
-from vimajax.layout import MAX_OBJECTS, SPATULA  # noqa: E402
-from vimajax.tasks import base, placement as pl, prompts  # noqa: E402
-
 MAX_SWEPT = 3
 SWEPT = np.arange(2, 2 + MAX_SWEPT)
 DISTRACT = np.arange(2 + MAX_SWEPT, 2 + 2 * MAX_SWEPT)
@@ -266,6 +36,25 @@ FLAG_CONSTRAINT = 0  # TaskState.flags slot of the latched constraint violation
 SMALL_BLOCK, RECTANGLE, LINE = (base.ids(("small block",))[0], base.ids(("three-sided rectangle",))[0],
                                 base.ids(("line",))[0])
 RECT_YAW = -np.pi / 2
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+  """The Config fields both sweep tasks have; each task's Config adds its own."""
+  possible_dragged_obj_texture: tuple[str, ...] = enc.T24  # swept blocks and distractors
+  possible_base_obj_texture: tuple[str, ...] = enc.T25  # rectangle and line
+  swept_count_probs: tuple[float, float, float] = (0.5, 0.25, 0.25)  # easy, n = 1, 2, 3
+  # Deviation: blocks of one pile are kept this far apart (0 = VIMA: independent, overlapping
+  # draws, which PyBullet resolves by popping them apart at the first step).
+  pile_min_center_dist: float = 0.045
+  distractors_clear_of_zone: bool = True  # deviation: no distractor spawns reaching the zone
+  oracle_max_steps: int = 8
+
+
+def prompt_text(episode, template: str) -> str:
+  """Host-side prompt string of one episode: the quantifier {det} is substituted."""
+  det = int(np.asarray(episode.prompt.words)[0])
+  return template.replace("{det}", DETS[det])
 
 
 def line_box(episode) -> Box2:
@@ -378,101 +167,3 @@ def evaluate(episode, state, obj_pos, obj_quat, include_oracle_goals=False):
   ref, _ = base.object_ref(episode, obj_pos, obj_quat)
   out = base.pending_out_of_workspace(episode, state.remaining, ref, first_only=False)
   return state, success, failure | (~success & out)
-
-
-def first_pending_block(episode, state):
-  """Slot of the block of the first pending goal (the oracle's `goals[0]`)."""
-  g = episode.goals
-  i = jnp.where(jnp.any(state.remaining), jnp.argmax(state.remaining), 0)
-  return g.obj[i]
-
-
-def push_is_clean(episode, obj_pos, obj_quat, slot, target, pending_slots, num_sub: int = 4):
-  """Whether pushing block `slot` to `target` keeps every rule, as the kinematic push model
-  predicts: it carries no other pending swept block (`pending_slots` bool [S]; carried blocks
-  would later enter the zone together), no swept block meets the line, no distractor reaches the
-  zone and no other swept block ends entirely in the zone. bool []."""
-  movable = episode.layout.active & ~episode.layout.fixed
-  hits = push_hits(obj_pos, movable, obj_pos[slot, :2], target)
-  slots = jnp.arange(movable.shape[0])
-  carries = jnp.any(hits & pending_slots & (slots != slot))
-  traj = kinematic_push(obj_pos, movable, obj_pos[slot, :2], target, num_sub)  # [T, S, 3]
-  act = episode.layout.active
-  line = line_box(episode)
-  zone = zone_box(episode)
-  q = jnp.broadcast_to(obj_quat, traj.shape[:2] + (4,))
-  line_hit = jnp.any(any_in_box(traj[:, SWEPT], q[:, SWEPT], line) & act[SWEPT])
-  final, qf = traj[-1], obj_quat
-  dis = episode.distractor & act
-  dis_in = jnp.any(any_in_box(final, qf, zone) & dis)
-  was_in = all_in_zone(obj_pos[SWEPT], qf[SWEPT], zone)
-  now_in = all_in_zone(final[SWEPT], qf[SWEPT], zone)
-  extra = jnp.any(now_in & ~was_in & act[SWEPT] & (jnp.asarray(SWEPT) != slot))
-  return ~(carries | line_hit | dis_in | extra)
-
-
-def choose_push(episode, state, obj_pos, obj_quat, candidates_fn, avoid_collateral: bool):
-  """The block the oracle pushes and its push target.
-
-  candidates_fn: block xy [2] -> (targets [K, 2], priority [], VIMA's push target [2]).
-  Without `avoid_collateral` this is VIMA's oracle: the first pending goal's block to its target.
-  With it (deviation), blocks are ranked by priority (higher first; e.g. the router's phase, so a
-  block on its way is finished first) and then goal order, and the first (block, target) whose
-  push `push_is_clean` is taken; if none is clean, VIMA's choice. Returns (slot [], target [2]).
-  """
-  g = episode.goals
-  first = first_pending_block(episode, state)
-  if not avoid_collateral:
-    return first, candidates_fn(obj_pos[first, :2])[2]
-
-  pending_slots = jnp.zeros(episode.layout.active.shape, bool).at[g.obj].max(state.remaining)
-
-  def per_goal(i):
-    s = g.obj[i]
-    targets, prio, _ = candidates_fn(obj_pos[s, :2])
-    clean = jax.vmap(lambda t: push_is_clean(episode, obj_pos, obj_quat, s, t,
-                                                             pending_slots))(targets)
-    return targets, prio, clean
-
-  targets, prio, clean = jax.vmap(per_goal)(jnp.arange(g.obj.shape[0]))  # [G,K,2], [G], [G,K]
-  usable = clean & state.remaining[:, None]
-  num_g = g.obj.shape[0]
-  score = jnp.where(jnp.any(usable, -1), prio * num_g - jnp.arange(num_g), -jnp.inf)
-  gi = jnp.argmax(score)
-  ki = jnp.argmax(usable[gi])
-  found = jnp.any(usable)
-  slot = jnp.where(found, g.obj[gi], first)
-  fallback = candidates_fn(obj_pos[first, :2])[2]
-  return slot, jnp.where(found, targets[gi, ki], fallback)
-
-
-def to_action(start_xy, target_xy) -> base.Action:
-  return base.clip_action(base.Action(*push_action(start_xy, target_xy)))
-
-
-def rollout_push(task, key, episode, max_steps: int, num_sub: int = 16):
-  """TEST TOOL: oracle + `kinematic_push` on ONE env, with `constraint_check` at `num_sub` blade
-  positions per push (standing in for the every-25-physics-steps check). Same outputs as
-  `kinematic.rollout`."""
-  pos, quat = base.initial_object_pose(episode.layout)
-  movable = episode.layout.active & ~episode.layout.fixed
-  state = task.init_state(episode)
-  state, _, _ = task.evaluate(episode, state, pos, quat, True)
-
-  def body(carry, k):
-    pos, quat, state, done, succ, fail, steps = carry
-    a = task.oracle(k, episode, state, pos, quat)
-    traj = kinematic_push(pos, movable, a.pose0_position, a.pose1_position, num_sub)
-    nstate = jax.lax.fori_loop(0, num_sub, lambda j, s: task.module.constraint_check(
-        episode, s, traj[j], quat), state)
-    npos = traj[-1]
-    nstate, s, f = task.evaluate(episode, nstate, npos, quat, True)
-    keep = lambda old, new: jax.tree.map(lambda o, n: jnp.where(done, o, n), old, new)
-    return (keep(pos, npos), quat, keep(state, nstate), done | s | f, jnp.where(done, succ, s),
-            jnp.where(done, fail, f), steps + (~done).astype(jnp.int32)), None
-
-  init = (pos, quat, state, jnp.asarray(False), jnp.asarray(False), jnp.asarray(False),
-          jnp.zeros((), jnp.int32))
-  (pos, quat, state, _, succ, fail, steps), _ = jax.lax.scan(
-      body, init, jax.random.split(key, max_steps))
-  return dict(success=succ, failure=fail, steps=steps, obj_pos=pos, obj_quat=quat, state=state)

@@ -1,0 +1,163 @@
+"""The compiled programs behind `vimajax.env`: batched reset / step / oracle of one task set.
+
+The task functions (`vimajax.tasks`, dispatched by a `vimajax.rollout.TaskSet`) and the executor
+are pure functions on ONE env, batched by the single `jax.vmap` of `Programs` and compiled once per
+(tasks, configs, executor, backend); `programs` caches them, so every env made for a task set
+shares them. Executors: "physics" (`vimajax.primitives` in the MJX world; a failed primitive is
+reported as a timeout) or "kinematic" (`vimajax.tasks.kinematic.execute`, idealised, no physics).
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from vimajax import layout as L
+from vimajax.env_spec import (ALL_TASKS, BACKENDS, EXECUTORS, MODALITIES, REGISTRY_KEYS, EnvError,
+                              resolve_task)
+from vimajax.tasks import base, kinematic
+
+
+def task_configs(names, task_kwargs):
+  """(unique names, their Configs): `task_kwargs` is one dict of Config overrides for every task,
+  or {task name or registry key: overrides}; unknown fields raise EnvError naming the valid ones."""
+  from vimajax.tasks import get_task
+  uniq = tuple(dict.fromkeys(names))
+  if task_kwargs and set(task_kwargs) <= set(ALL_TASKS) | set(REGISTRY_KEYS):
+    per = {resolve_task(k): v for k, v in task_kwargs.items()}
+  else:
+    per = {n: task_kwargs for n in uniq}
+  cfgs = {}
+  for n in uniq:
+    cfg = get_task(n).default_config()
+    kw = {k: tuple(v) if isinstance(v, list) else v for k, v in (per.get(n) or {}).items()}
+    fields = {f.name for f in dataclasses.fields(cfg)}
+    if set(kw) - fields:
+      raise EnvError(f"task_kwargs {sorted(set(kw) - fields)} unknown for {n}; valid: "
+                     f"{', '.join(sorted(fields))}")
+    cfgs[n] = dataclasses.replace(cfg, **kw)
+  return uniq, tuple(cfgs[n] for n in uniq)
+
+
+def physics_available() -> bool:
+  try:
+    from vimajax import primitives as prim
+  except ImportError:
+    return False
+  return hasattr(prim, "pick_place") and hasattr(prim, "push")
+
+
+def resolve_options(modalities, backend, executor):
+  """Validated (modalities tuple, backend, executor) with "auto" resolved."""
+  mods = tuple(modalities)
+  if not mods or any(m not in MODALITIES for m in mods) or len(set(mods)) != len(mods):
+    raise EnvError(f"modalities {mods} invalid: a non-empty subset of {MODALITIES} ('depth' is "
+                   f"not supported, as in VIMA-Bench)")
+  if backend not in BACKENDS:
+    raise EnvError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
+  if executor not in EXECUTORS:
+    raise EnvError(f"unknown executor {executor!r}; valid: {', '.join(EXECUTORS)}")
+  if backend == "auto":
+    backend = "warp" if jax.default_backend() == "gpu" else "jax"
+  if executor == "auto":
+    executor = "physics" if physics_available() else "kinematic"
+  return mods, backend, executor
+
+
+@functools.lru_cache(maxsize=8)
+def programs(names: tuple, cfgs: tuple, executor: str, backend: str, num_envs: int) -> "Programs":
+  """The shared `Programs` of a task set (num_envs matters for warp only; pass 1 otherwise)."""
+  return Programs(names, cfgs, executor, backend, num_envs)
+
+
+class Programs:
+  """The jitted batched reset / step / oracle of one task set, shared by every env made for it.
+
+  Exec state per env: `vimajax.world.WorldState` (physics) or (obj_pos [S, 3], obj_quat [S, 4])
+  (kinematic); `qpos` [nq] of the world is returned for rendering either way."""
+
+  def __init__(self, names, cfgs, executor, backend, num_envs):
+    from vimajax import rollout as ro
+    from vimajax.world import World, WorldConfig
+    self.taskset = ro.TaskSet(names, None, configs=dict(zip(names, cfgs)))
+    # warp sizes its contact buffers for a number of worlds; jax needs no such hint
+    self.world = World(WorldConfig(impl="jax") if backend != "warp" else
+                       WorldConfig(impl="warp", num_envs=num_envs))
+    self.executor = executor
+    self._renderer = None
+    ts, w = self.taskset, self.world
+    # one end effector in the set: its executor only (a traced choice would run and compile both)
+    ees = {t.ee for t in ts.tasks}
+    ee = ees.pop() if len(ees) == 1 else None
+
+    def poses(es):
+      return w.object_poses(es) if executor == "physics" else es
+
+    def qpos(ep, es):
+      if executor == "physics":
+        return es.data.qpos
+      lay, (pos, quat) = ep.layout, es
+      slots = jnp.where(lay.active[:, None], jnp.concatenate([pos, quat], -1),
+                        w.slot_hold_pose(lay))
+      return w.reset_qpos(lay).at[jnp.asarray(w.ix.slot_qpos)].set(slots)
+
+    def reset(key, task_id, env_index, include):
+      ep = ts.sample(key, task_id)
+      es = (w.reset(ep.layout, world_id=env_index) if executor == "physics"
+            else base.initial_object_pose(ep.layout))
+      st = ts.init_state(ep)
+      st, _, _ = ts.evaluate(ep, st, *poses(es), include)  # §9.3 the action-less step
+      return ep, es, st, qpos(ep, es)
+
+    def execute(es, ep, a, st):
+      check = lambda s, p, q: ts.constraint_check(ep, s, p, q)
+      if executor == "kinematic":
+        pos, quat, st2 = kinematic.execute(ep, st, *es, a, check, ee=ee)
+        return (pos, quat), st2, jnp.asarray(False)
+      from vimajax import primitives as prim
+      ad = {k: getattr(a, k) for k in ("pose0_position", "pose0_rotation", "pose1_position",
+                                       "pose1_rotation")}
+      push, pick = (lambda s: prim.push(w, s, ad)), (lambda s: prim.pick_place(w, s, ad))
+      if ee is None:
+        es2, info = jax.lax.cond(ep.layout.ee == L.SPATULA, push, pick, es)
+      else:
+        es2, info = (push if ee == L.SPATULA else pick)(es)
+      return es2, check(st, *w.object_poses(es2)), info.failed
+
+    def step(es, ep, st, a, moved, include):
+      es2, st2, timeout = execute(es, ep, a, st)
+      es2 = jax.tree.map(lambda x, y: jnp.where(moved, x, y), es2, es)
+      st2 = jax.tree.map(lambda x, y: jnp.where(moved, x, y), st2, st)
+      st3, s, f = ts.evaluate(ep, st2, *poses(es2), include)
+      st3 = jax.tree.map(lambda x, y: jnp.where(timeout, x, y), st2, st3)  # timeout: no update
+      return es2, st3, s, f, timeout & moved, qpos(ep, es2)
+
+    def oracle(key, ep, st, es):
+      return ts.oracle(key, ep, st, *poses(es))
+
+    self._fns = dict(reset=reset, step=step)
+    self._jit = {}
+    self.oracle = jax.jit(jax.vmap(oracle))
+
+  def fn(self, name: str, include_oracle_goals: bool):
+    """jit(vmap(reset | step)) with `include_oracle_goals` static (compiled on first use).
+
+    reset(keys uint32 [B, 2], task_ids int32 [B], env_index int32 [B]) -> (episode, exec state,
+    task state, qpos); step(exec state, episode, task state, Action, moved bool [B]) ->
+    (exec state, task state, success, failure, timeout, qpos), all with a leading B axis."""
+    k = (name, bool(include_oracle_goals))
+    if k not in self._jit:
+      f = functools.partial(self._fns[name], include=bool(include_oracle_goals))
+      self._jit[k] = jax.jit(jax.vmap(f))
+    return self._jit[k]
+
+  @property
+  def renderer(self):
+    if self._renderer is None:
+      import atexit
+      from vimajax.render import CpuRenderer
+      self._renderer = CpuRenderer(self.world)
+      atexit.register(self._renderer.close)  # before EGL itself is torn down at exit
+    return self._renderer

@@ -1,0 +1,93 @@
+"""The sweep oracles' choice of block and push target (spec 7.12, 7.13 and a deviation).
+
+VIMA's oracle pushes the block of the first pending goal. `choose_push(..., avoid_collateral=True)`
+instead ranks the pending blocks and candidate targets and takes the first push that the kinematic
+push model (`vimajax.tasks.sweep_push`) predicts keeps every rule.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from vimajax.tasks import base
+from vimajax.tasks.sweep_geometry import all_in_zone, any_in_box
+from vimajax.tasks.sweep_push import kinematic_push, push_action, push_hits
+from vimajax.tasks.sweeps import SWEPT, line_box, zone_box
+
+
+def first_pending_block(episode, state):
+  """Slot of the block of the first pending goal (the oracle's `goals[0]`)."""
+  g = episode.goals
+  i = jnp.where(jnp.any(state.remaining), jnp.argmax(state.remaining), 0)
+  return g.obj[i]
+
+
+def push_is_clean(episode, obj_pos, obj_quat, slot, target, pending_slots, num_sub: int = 4):
+  """Whether pushing block `slot` to `target` keeps every rule, as the kinematic push model
+  predicts: it carries no other pending swept block (`pending_slots` bool [S]; carried blocks
+  would later enter the zone together), no swept block meets the line, no distractor reaches the
+  zone and no other swept block ends entirely in the zone. bool []."""
+  movable = episode.layout.active & ~episode.layout.fixed
+  hits = push_hits(obj_pos, movable, obj_pos[slot, :2], target)
+  slots = jnp.arange(movable.shape[0])
+  carries = jnp.any(hits & pending_slots & (slots != slot))
+  traj = kinematic_push(obj_pos, movable, obj_pos[slot, :2], target, num_sub)  # [T, S, 3]
+  act = episode.layout.active
+  line = line_box(episode)
+  zone = zone_box(episode)
+  q = jnp.broadcast_to(obj_quat, traj.shape[:2] + (4,))
+  line_hit = jnp.any(any_in_box(traj[:, SWEPT], q[:, SWEPT], line) & act[SWEPT])
+  final, qf = traj[-1], obj_quat
+  dis = episode.distractor & act
+  dis_in = jnp.any(any_in_box(final, qf, zone) & dis)
+  was_in = all_in_zone(obj_pos[SWEPT], qf[SWEPT], zone)
+  now_in = all_in_zone(final[SWEPT], qf[SWEPT], zone)
+  extra = jnp.any(now_in & ~was_in & act[SWEPT] & (jnp.asarray(SWEPT) != slot))
+  return ~(carries | line_hit | dis_in | extra)
+
+
+def choose_push(episode, state, obj_pos, obj_quat, candidates_fn, avoid_collateral: bool):
+  """The block the oracle pushes and its push target.
+
+  candidates_fn: block xy [2] -> (targets [K, 2], priority [], VIMA's push target [2]).
+  Without `avoid_collateral` this is VIMA's oracle: the first pending goal's block to its target.
+  With it (deviation), blocks are ranked by priority (higher first; e.g. the router's phase, so a
+  block on its way is finished first) and then goal order, and the first (block, target) whose
+  push `push_is_clean` is taken; if none is clean, VIMA's choice. Returns (slot [], target [2]).
+  """
+  g = episode.goals
+  first = first_pending_block(episode, state)
+  if not avoid_collateral:
+    return first, candidates_fn(obj_pos[first, :2])[2]
+
+  pending_slots = jnp.zeros(episode.layout.active.shape, bool).at[g.obj].max(state.remaining)
+
+  def per_goal(i):
+    s = g.obj[i]
+    targets, prio, _ = candidates_fn(obj_pos[s, :2])
+    clean = jax.vmap(lambda t: push_is_clean(episode, obj_pos, obj_quat, s, t,
+                                             pending_slots))(targets)
+    return targets, prio, clean
+
+  targets, prio, clean = jax.vmap(per_goal)(jnp.arange(g.obj.shape[0]))  # [G,K,2], [G], [G,K]
+  usable = clean & state.remaining[:, None]
+  num_g = g.obj.shape[0]
+  score = jnp.where(jnp.any(usable, -1), prio * num_g - jnp.arange(num_g), -jnp.inf)
+  gi = jnp.argmax(score)
+  ki = jnp.argmax(usable[gi])
+  found = jnp.any(usable)
+  slot = jnp.where(found, g.obj[gi], first)
+  fallback = candidates_fn(obj_pos[first, :2])[2]
+  return slot, jnp.where(found, targets[gi, ki], fallback)
+
+
+def to_action(start_xy, target_xy) -> base.Action:
+  return base.clip_action(base.Action(*push_action(start_xy, target_xy)))
+
+
+def make_oracle(candidates, avoid_collateral: bool = True):
+  """A sweep task's oracle: candidates(episode) -> candidates_fn of `choose_push`."""
+  def oracle(key, episode, state, obj_pos, obj_quat) -> base.Action:
+    s, t = choose_push(episode, state, obj_pos, obj_quat, candidates(episode), avoid_collateral)
+    return to_action(obj_pos[s, :2], t)
+  return oracle

@@ -1,0 +1,79 @@
+"""Kinematic model of the spatula push (spec 1.6), used by the sweep oracles and tests.
+
+No physics: blocks in the blade's swept corridor are carried in front of it; see `kinematic_push`.
+Positions are world xyz, quaternions MuJoCo (w, x, y, z); slot arrays are [S, ...].
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from vimajax.tasks.sweep_geometry import BLOCK_HALF, WS_HIGH, WS_LOW
+
+PUSH_BACKOFF = 0.02  # start 2 cm behind pose0
+PUSH_SHORT = 0.05  # stop 5 cm short of pose1
+CARRY_SHORT = PUSH_SHORT - 0.0025 - 0.015  # a carried block stops this far before pose1
+BLADE_HALF_WIDTH = 0.025  # 5 cm blade
+BLADE_HALF_THICK = 0.0025
+
+
+def push_action(start_xy, target_xy):
+  """Oracle push from the block centre to the target, identity rotations (xyzw)."""
+  ident = jnp.array([0.0, 0.0, 0.0, 1.0], jnp.float32)
+  clip = lambda p: jnp.clip(p, jnp.asarray(WS_LOW), jnp.asarray(WS_HIGH))
+  return clip(start_xy), ident, clip(target_xy), ident
+
+
+def _corridor(obj_pos, movable, pose0_xy, pose1_xy):
+  d = pose1_xy - pose0_xy
+  d = d / jnp.maximum(jnp.linalg.norm(d), 1e-9)
+  n = jnp.stack([-d[1], d[0]])
+  a = pose0_xy - PUSH_BACKOFF * d
+  b = pose1_xy - PUSH_SHORT * d
+  length = jnp.maximum((b - a) @ d, 0.0)
+  rel = obj_pos[:, :2] - a
+  s, lat = rel @ d, rel @ n
+  hit = movable & (jnp.abs(lat) < BLADE_HALF_WIDTH + BLOCK_HALF) & (s > -BLOCK_HALF)
+  hit &= s < length + BLADE_HALF_THICK + BLOCK_HALF  # beyond the blade's end: untouched
+  return d, n, a, length, s, lat, hit
+
+
+def push_hits(obj_pos, movable, pose0_xy, pose1_xy):
+  """bool [S]: blocks the kinematic push model would carry (see `kinematic_push`)."""
+  return _corridor(obj_pos, movable, pose0_xy, pose1_xy)[-1]
+
+
+def kinematic_push(obj_pos, movable, pose0_xy, pose1_xy, num_sub: int = 16):
+  """Kinematic push model (tests only, no physics).
+
+  The blade runs straight from pose0 - 0.02 d to pose1 - 0.05 d (1.6). A movable block whose centre
+  lies in the swept corridor (|lateral offset| < blade half width + block half size, between the
+  blade's start and end) is carried in front of the blade; several carried blocks queue up one
+  block length apart in their original order along d. Blocks keep their yaw and never move
+  sideways; a carried block does not push blocks outside the blade's corridor.
+  Returns the positions at `num_sub` evenly spaced blade positions: [num_sub, S, 3] (last = final).
+  """
+  d, n, a, length, s, lat, hit = _corridor(obj_pos, movable, pose0_xy, pose1_xy)
+  front = BLADE_HALF_THICK + BLOCK_HALF
+  order = jnp.where(hit, s, jnp.inf)
+  rank = (order[None, :] < order[:, None]).sum(-1)  # how many carried blocks are behind
+  offset = front + 2 * BLOCK_HALF * rank
+
+  def at(t):
+    blade = t * length
+    new_s = jnp.where(hit, jnp.maximum(s, blade + offset), s)
+    xy = a + new_s[:, None] * d + lat[:, None] * n
+    return obj_pos.at[:, :2].set(jnp.where(hit[:, None], xy, obj_pos[:, :2]))
+
+  ts = (jnp.arange(num_sub) + 1.0) / num_sub
+  return jax.vmap(at)(ts)
+
+
+def checked_push(obj_pos, obj_quat, movable, pose0_xy, pose1_xy, state, check,
+                 num_sub: int = 16):
+  """`kinematic_push` with an in-motion check at every blade position, standing in for the
+  rollout's every-25-physics-steps check. check(state, pos [S, 3], quat [S, 4]) -> state.
+  Returns (final obj_pos [S, 3], state)."""
+  traj = kinematic_push(obj_pos, movable, pose0_xy, pose1_xy, num_sub)
+  state = jax.lax.fori_loop(0, num_sub, lambda j, s: check(s, traj[j], obj_quat), state)
+  return traj[-1], state
