@@ -21,8 +21,9 @@ stage_env() {
 }
 stage_world() {
   python3 -m vimajax.sample_render --renderer warp --out "$ART/images" --num-envs 4 --settle 60
-  python3 -m benchmarks.world --backend warp --num-envs "${WORLD_ENVS:-1024,4096,16384}" --render warp
+  python3 -m benchmarks.world --backend warp --num-envs "${WORLD_ENVS:-256,1024,4096,16384}" --render warp
 }
+stage_worldjax() { python3 -m benchmarks.world --backend jax --num-envs "${WORLDJAX_ENVS:-1024,4096}" --render none; }
 stage_prim() {
   python3 -m benchmarks.primitives --backend warp --num-envs "${PRIM_ENVS:-4096}" \
     --trials "${PRIM_TRIALS:-1000}" --max-seconds "${PRIM_SECONDS:-150}"
@@ -30,7 +31,7 @@ stage_prim() {
 stage_model() { python3 -m benchmarks.model --sizes "${MODEL_SIZES:-20M,92M,200M}" --batch 128; }
 stage_train() { python3 -m benchmarks.train --sizes "${TRAIN_SIZES:-2M,20M,200M}" --batch 128; }
 
-declare -A LIMIT=([env]=60 [world]=240 [prim]=200 [model]=150 [train]=180)
+declare -A LIMIT=([env]=60 [world]=240 [worldjax]=150 [prim]=200 [model]=150 [train]=180)
 
 pack() {
   cp benchmarks/results.csv "$OUT/results.csv" 2>/dev/null
@@ -39,7 +40,7 @@ pack() {
 
 for s in "$@"; do
   if ! declare -F "stage_$s" >/dev/null; then
-    echo "unknown stage $s; valid: env world prim model train" | tee -a "$OUT/log.txt"; continue
+    echo "unknown stage $s; valid: env world worldjax prim model train" | tee -a "$OUT/log.txt"; continue
   fi
   lim_var="LIMIT_$s"; lim=${!lim_var:-${LIMIT[$s]:-300}}
   echo "=== $s (limit ${lim}s) $(date -u +%T)" | tee -a "$OUT/log.txt"
