@@ -106,11 +106,16 @@ OBJECT_NAMES: tuple[str, ...] = tuple(o.name for o in OBJECTS)
 OBJECT_INDEX: dict[str, int] = {o.name: i for i, o in enumerate(OBJECTS)}
 
 
+def _lookup(index: dict, kind: str, name: str, what: str = "names"):
+  """index[name]; a ValueError listing the valid keys otherwise."""
+  if name not in index:
+    raise ValueError(f"unknown {kind} {name!r}; valid {what}: {', '.join(index)}")
+  return index[name]
+
+
 def object_index(name: str) -> int:
   """Index of a prompt name in OBJECTS; raises ValueError listing the valid names."""
-  if name not in OBJECT_INDEX:
-    raise ValueError(f"unknown object {name!r}; valid names: {', '.join(OBJECT_NAMES)}")
-  return OBJECT_INDEX[name]
+  return _lookup(OBJECT_INDEX, "object", name)
 
 
 def get_object(name: str) -> ObjectType:
@@ -201,9 +206,7 @@ TEXTURE_INDEX: dict[str, int] = {t.name: i for i, t in enumerate(TEXTURES)}
 
 def texture_index(name: str) -> int:
   """Index of a texture name in TEXTURES; raises ValueError listing the valid names."""
-  if name not in TEXTURE_INDEX:
-    raise ValueError(f"unknown texture {name!r}; valid names: {', '.join(TEXTURE_NAMES)}")
-  return TEXTURE_INDEX[name]
+  return _lookup(TEXTURE_INDEX, "texture", name)
 
 
 def get_texture(name: str) -> Texture:
@@ -310,16 +313,12 @@ TEXTURE_POOLS = {
 def object_ids(names) -> list[int]:
   """OBJECTS indices of a pool (tuple of names or a key of OBJECT_POOLS)."""
   if isinstance(names, str):
-    if names not in OBJECT_POOLS:
-      raise ValueError(f"unknown object pool {names!r}; valid pools: {', '.join(OBJECT_POOLS)}")
-    names = OBJECT_POOLS[names]
+    names = _lookup(OBJECT_POOLS, "object pool", names, "pools")
   return [object_index(n) for n in names]
 
 
 def texture_ids(names) -> list[int]:
   """TEXTURES indices of a pool (tuple of names or a key of TEXTURE_POOLS)."""
   if isinstance(names, str):
-    if names not in TEXTURE_POOLS:
-      raise ValueError(f"unknown texture pool {names!r}; valid pools: {', '.join(TEXTURE_POOLS)}")
-    names = TEXTURE_POOLS[names]
+    names = _lookup(TEXTURE_POOLS, "texture pool", names, "pools")
   return [texture_index(n) for n in names]

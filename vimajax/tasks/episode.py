@@ -152,10 +152,10 @@ def make_episode(task_name: str, key, scene, goals: Goals, distractor, pos_eps, 
 
 
 def ids(names) -> np.ndarray:
-  """OBJECTS indices of a tuple of prompt names (errors list the valid names)."""
-  return np.asarray([enc.object_index(n) for n in names], np.int32)
+  """int32 OBJECTS indices of a tuple of prompt names (errors list the valid names)."""
+  return np.asarray(enc.object_ids(tuple(names)), np.int32)
 
 
 def tex_ids(names) -> np.ndarray:
-  """TEXTURES indices of a tuple of texture names (errors list the valid names)."""
-  return np.asarray([enc.texture_index(n) for n in names], np.int32)
+  """int32 TEXTURES indices of a tuple of texture names (errors list the valid names)."""
+  return np.asarray(enc.texture_ids(tuple(names)), np.int32)
