@@ -86,7 +86,9 @@ def _client_episode(task, executor="kinematic"):
     _check_obs(obs, ee)
     if done:
       break
-  return env, max_steps, info, n
+  outcome = ("success" if info["success"] else "failure" if info["failure"] else
+             "primitive failed (timeout)" if done else "step limit")
+  return env, max_steps, info, f"{outcome} after {n} steps"
 
 
 @pytest.mark.parametrize("task", [pytest.param(t, marks=() if t in FAST else pytest.mark.slow)
@@ -101,10 +103,9 @@ def test_oracle_client_succeeds(task):
 @pytest.mark.parametrize("task", ALL_TASKS)
 def test_oracle_client_succeeds_physics(task):
   t0 = time.time()
-  env, _, info, steps = _client_episode(task, executor="physics")
+  env, _, info, outcome = _client_episode(task, executor="physics")
   assert env.executor == "physics"
-  print(f"\nPHYSICS {task}: success={info['success']} failure={info['failure']} "
-        f"steps={steps} wall={time.time() - t0:.0f}s prompt={env.prompt!r}")
+  print(f"\nPHYSICS {task}: {outcome}, wall {time.time() - t0:.0f} s, prompt {env.prompt!r}")
   assert info["success"] and not info["failure"], (task, env.prompt)
 
 
