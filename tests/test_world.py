@@ -176,3 +176,9 @@ def test_attach_refuses_fixed_and_empty_slots(world, fns):
 def test_bad_impl_raises():
   with pytest.raises(WorldError, match="valid: jax, warp"):
     World(WorldConfig(impl="cuda"))
+
+
+def test_warp_batch_larger_than_num_envs_raises():
+  w = World(WorldConfig(num_slots=SLOTS, impl="warp", num_envs=2))
+  with pytest.raises(WorldError, match="num_envs >= 3"):
+    w.batch_reset(_stack(*HETERO, HETERO[0]))

@@ -307,24 +307,20 @@ class World:
 
   def contacts(self, state: WorldState) -> jnp.ndarray:
     """bool [S + 2, S + 2] symmetric: entities 0 ground, 1 tool tip (the env's EE), 2 + i slot i."""
-    geom, dist = self._contact_arrays(state)
-    e1, e2 = self._geom_entity[geom[:, 0]], self._geom_entity[geom[:, 1]]
-    on = (dist < self.config.touch_dist) & (e1 >= 0) & (e2 >= 0)
     n = self.ix.num_slots + 2
-    e1, e2 = jnp.where(on, e1, 0), jnp.where(on, e2, 0)
-    mat = jnp.zeros((n, n), bool).at[e1, e2].max(on).at[e2, e1].max(on)
-    return mat
-
-  def _contact_arrays(self, state):
     d = state.data
     if self.config.impl == "jax":
       c = d._impl.contact
-      return c.geom, c.dist
-    # Warp keeps one contact buffer for all worlds: keep this world's live contacts.
+      return _touch_matrix(self._geom_entity, c.geom, c.dist < self.config.touch_dist, n)
+    # MJX-Warp keeps one contact buffer for all worlds (unbatched even under vmap). The matrices
+    # of ALL worlds are built from it in one pass, which vmap leaves unbatched (computed once per
+    # batch, not once per env), and this env's matrix is picked by its world id.
     imp = d._impl
-    idx = jnp.arange(imp.contact__dist.shape[0])
-    live = (idx < imp.nacon.reshape(-1)[0]) & (imp.contact__worldid == state.world_id)
-    return imp.contact__geom, jnp.where(live, imp.contact__dist, jnp.inf)
+    live = ((jnp.arange(imp.contact__dist.shape[0]) < imp.nacon.reshape(-1)[0])
+            & (imp.contact__dist < self.config.touch_dist))
+    every = _touch_matrix(self._geom_entity, imp.contact__geom, live, n,
+                          world=imp.contact__worldid, num_worlds=self.config.num_envs)
+    return every[state.world_id]
 
   def tip_touches(self, state: WorldState) -> jnp.ndarray:
     """bool [S + 1]: the tool tip touches slot i ([:S]) / anything at all ([S], ground included)."""
@@ -348,6 +344,9 @@ class World:
     """jit(vmap(reset)) over layouts [N, ...]; world ids are 0..N-1."""
     def f(layouts):
       n = layouts.obj_type.shape[0]
+      if self.config.impl == "warp" and n > self.config.num_envs:
+        raise WorldError(f"a batch of {n} envs on MJX-Warp needs WorldConfig(num_envs >= {n}) "
+                         f"(contact buffer and render context size); got {self.config.num_envs}")
       return jax.vmap(lambda l, i: self.reset(l, world_id=i))(layouts, jnp.arange(n))
     return jax.jit(f)
 
@@ -383,6 +382,18 @@ class World:
     for k, v in f.items():
       getattr(out, k)[...] = np.asarray(v).reshape(getattr(out, k).shape)
     return out
+
+
+def _touch_matrix(entity, geom, on, n, world=None, num_worlds=1):
+  """Contact pairs -> bool [n, n] (or [num_worlds, n, n] given each contact's world)."""
+  e1, e2 = entity[geom[:, 0]], entity[geom[:, 1]]
+  on = on & (e1 >= 0) & (e2 >= 0)
+  e1, e2 = jnp.where(on, e1, 0), jnp.where(on, e2, 0)
+  if world is None:
+    return jnp.zeros((n, n), bool).at[e1, e2].max(on).at[e2, e1].max(on)
+  w = jnp.where(on, world, 0)
+  mat = jnp.zeros((num_worlds, n, n), bool)
+  return mat.at[w, e1, e2].max(on, mode="drop").at[w, e2, e1].max(on, mode="drop")
 
 
 def _copy_model(m):
