@@ -46,17 +46,20 @@ def compose_frame(obs: dict, panel: np.ndarray, caption: str = "") -> np.ndarray
   return np.concatenate(parts, axis=0)
 
 
-def _fit_width(img, w):
-  out = np.full((img.shape[0], w, 3), 255, np.uint8)
-  out[:, :min(w, img.shape[1])] = img[:, :w]
+def _on_white(img: np.ndarray, h: int, w: int) -> np.ndarray:
+  """`img` [h0, w0, 3] at the top left of a white [h, w, 3] canvas (cropped if larger)."""
+  out = np.full((h, w, 3), 255, np.uint8)
+  out[:min(h, img.shape[0]), :min(w, img.shape[1])] = img[:h, :w]
   return out
+
+
+def _fit_width(img, w):
+  return _on_white(img, img.shape[0], w)
 
 
 def _pad16(frame: np.ndarray) -> np.ndarray:
   h, w = frame.shape[:2]
-  out = np.full((-(-h // 16) * 16, -(-w // 16) * 16, 3), 255, np.uint8)
-  out[:h, :w] = frame
-  return out
+  return _on_white(frame, -(-h // 16) * 16, -(-w // 16) * 16)
 
 
 def _scale(frame: np.ndarray, s: float) -> np.ndarray:
