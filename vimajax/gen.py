@@ -2,6 +2,10 @@
 
   python -m vimajax.gen --num-envs 512 [--tasks all|a,b] [--episodes-per-task N] [--partition train]
       [--out DIR] [--seed S] [--backend auto|jax|warp] [--source auto|sim|synthetic] [--no-rgb]
+      [--executor auto|kinematic|physics]
+
+Backends: jax (MJX-JAX world, CPU renderer), warp (MJX-Warp world + WarpRenderer, the GPU path; it
+also runs on a CPU with warp-lang), auto (warp on a GPU, else jax).
 
 Episodes are a pure function of (task, partition, attempt, seed): each task has its own stream of
 attempts 0, 1, 2, ...; failed attempts are counted and discarded, and the task's first N successful
@@ -78,11 +82,17 @@ def resolve_tasks(spec: str, partition: str) -> list[str]:
   return names
 
 
-def make_source(name: str, cfg: schema.DataConfig, num_envs: int, backend: str) -> schema.EpisodeSource:
+EXECUTORS = ("auto", "kinematic", "physics")
+
+
+def make_source(name: str, cfg: schema.DataConfig, num_envs: int, backend: str,
+                executor: str = "auto") -> schema.EpisodeSource:
   if backend not in BACKENDS:
     raise GenError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
   if name not in SOURCES:
     raise GenError(f"unknown source {name!r}; valid: {', '.join(SOURCES)}")
+  if executor not in EXECUTORS:
+    raise GenError(f"unknown executor {executor!r}; valid: {', '.join(EXECUTORS)}")
   if name in ("auto", "sim"):
     try:
       factory, why = _sim_factory()
@@ -91,7 +101,9 @@ def make_source(name: str, cfg: schema.DataConfig, num_envs: int, backend: str) 
         raise
       factory, why = None, f"importing it failed: {type(e).__name__}: {e}"
     if factory is not None:
-      return factory(cfg, num_envs, backend)
+      if executor == "auto":
+        return factory(cfg, num_envs, backend)
+      return factory(cfg, num_envs, backend, executor)
     if name == "sim":
       raise GenError(f"--source sim is unavailable: {why}; use --source synthetic for test data")
     print(f"vimajax.gen: simulator source unavailable ({why})", file=sys.stderr)
@@ -156,14 +168,14 @@ def _allocate(need, tried, succeeded, next_attempt, num_envs, tasks, partition, 
 def generate(out: str | Path = DEFAULT_OUT, *, tasks: str = "all", episodes_per_task: int = 4,
              partition: str = "train", seed: int = 0, num_envs: int = 16, backend: str = "auto",
              source: str = "auto", store_rgb: bool = True, shard_size: int = 32,
-             progress: bool = True, log=print) -> dict:
+             progress: bool = True, log=print, executor: str = "auto") -> dict:
   """Generate (or resume) a dataset in `out`; returns the summary dict (also in summary.json)."""
   if episodes_per_task < 1 or num_envs < 1 or shard_size < 1:
     raise GenError("episodes_per_task, num_envs and shard_size must be >= 1")
   partition = canonical_partition(partition)
   task_list = resolve_tasks(tasks, partition)
   cfg = schema.DataConfig(store_rgb=store_rgb)
-  src = make_source(source, cfg, num_envs, backend)
+  src = make_source(source, cfg, num_envs, backend, executor)
   if src.synthetic:
     log(f"vimajax.gen: using the SYNTHETIC test source ({src.name}): episodes are fake, not simulated")
   identity = {"tasks": task_list, "partition": partition, "episodes_per_task": episodes_per_task,
@@ -193,15 +205,29 @@ def generate(out: str | Path = DEFAULT_OUT, *, tasks: str = "all", episodes_per_
 
 
 class _Committer:
-  """Writes shards and the manifest in order on one background thread (overlaps generation)."""
+  """Packs and writes shards on a pool of threads (overlapping generation) and records them in the
+  manifest strictly in shard order: a shard written but not yet recorded when the run dies is
+  debris, removed on resume (store.clean_debris)."""
 
-  def __init__(self, root, manifest, max_pending=2):
-    self.root, self.manifest, self.max_pending = root, manifest, max_pending
-    self.pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="commit")
+  def __init__(self, root, manifest, cfg, workers=None):
+    import os
+    self.root, self.manifest, self.cfg = root, manifest, cfg
+    self.workers = workers or max(1, min(8, (os.cpu_count() or 2) - 1))
+    self.pool = concurrent.futures.ThreadPoolExecutor(self.workers, thread_name_prefix="commit")
     self.pending = collections.deque()
+    self.busy_s = 0.0  # summed worker time packing + writing
+    self.wait_s = 0.0  # time the generator waited for the writers
 
-  def _commit(self, s, arrays, counts, state):
+  def _write(self, s, refs):
+    t0 = time.perf_counter()
+    eps = [store.pack_episode(raw, b, req, k, self.cfg) for raw, b, req, k in refs]
+    arrays = {name: np.stack([e[name] for e in eps]) for name in eps[0]}
     entry = store.write_shard(self.root, s, arrays)
+    return entry, time.perf_counter() - t0
+
+  def _record(self, fut, counts, state):
+    entry, busy = fut.result()  # re-raises a writer error
+    self.busy_s += busy
     entry["counts"], entry["state"] = counts, state
     m = self.manifest
     m["shards"].append(entry)
@@ -210,17 +236,23 @@ class _Committer:
     m["num_episodes"] = sum(m["counts"].values())
     store.write_json_atomic(self.root / store.MANIFEST, m)
 
-  def submit(self, *args):
-    while self.pending and (self.pending[0].done() or len(self.pending) >= self.max_pending):
-      self.pending.popleft().result()  # re-raises a writer error; bounds memory
-    self.pending.append(self.pool.submit(self._commit, *args))
+  def submit(self, s, refs, counts, state):
+    t0 = time.perf_counter()
+    while self.pending and (self.pending[0][0].done() or len(self.pending) >= 2 * self.workers):
+      self._record(*self.pending.popleft())  # bounds memory: at most 2 x workers shards in flight
+    self.wait_s += time.perf_counter() - t0
+    self.pending.append((self.pool.submit(self._write, s, refs), counts, state))
 
   def close(self):
+    t0 = time.perf_counter()
     try:
       while self.pending:
-        self.pending.popleft().result()
+        self._record(*self.pending.popleft())
     finally:
+      for fut, _, _ in self.pending:
+        fut.cancel()
       self.pool.shutdown(wait=True)
+      self.wait_s += time.perf_counter() - t0
 
 
 def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, log):
@@ -239,7 +271,8 @@ def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, lo
   bar = tqdm(total=plan.total, initial=committed, unit="ep", disable=not progress,
              desc="vimajax.gen", dynamic_ncols=True, file=sys.stderr)
 
-  committer = _Committer(root, manifest)
+  committer = _Committer(root, manifest, cfg)
+  gen_s = 0.0
 
   def postfix():
     parts = [f"{schema.TASK_NAMES.index(t) + 1:02d}:{gen_k[t]}" for t in tasks]
@@ -249,8 +282,7 @@ def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, lo
     while s < plan.num_shards:
       slots = plan.shard_slots(s)
       if all(plan.slot(j)[1] in found[plan.slot(j)[0]] for j in slots):
-        eps = [found[t].pop(k) for t, k in map(plan.slot, slots)]
-        arrays = {name: np.stack([e[name] for e in eps]) for name in eps[0]}
+        refs = [found[t].pop(k) for t, k in map(plan.slot, slots)]
         kept = {t: 0 for t in tasks}
         for j in range(slots.stop):
           kept[plan.slot(j)[0]] += 1
@@ -261,7 +293,7 @@ def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, lo
           state[t] = {"kept": kept[t], "next_attempt": cursor, "failed": cursor - kept[t]}
         last = state
         counts = {t: sum(1 for j in slots if plan.slot(j)[0] == t) for t in tasks}
-        committer.submit(s, arrays, counts, state)
+        committer.submit(s, refs, counts, state)
         s += 1
         continue
       need, j = {t: 0 for t in tasks}, slots.start
@@ -277,7 +309,9 @@ def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, lo
       for t in tasks:
         if tried[t] > 50 * plan.per_task + 1000 and succeeded[t] * 20 < tried[t]:
           raise GenError(f"task {t}: only {succeeded[t]} successes in {tried[t]} attempts; giving up")
+      t_gen = time.perf_counter()
       raw = src.generate(requests)
+      gen_s += time.perf_counter() - t_gen
       for b, req in enumerate(requests):
         t = req.task
         next_attempt[t] = req.attempt + 1
@@ -286,7 +320,7 @@ def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, lo
         succeeded[t] += ok
         failed_run += (not ok) and gen_k[t] < plan.per_task  # surplus attempts are not failures
         if ok and gen_k[t] < plan.per_task:
-          found[t][gen_k[t]] = store.pack_episode(raw, b, req, gen_k[t], cfg)
+          found[t][gen_k[t]] = (raw, b, req, gen_k[t])  # packed by the committer
           succ_attempt[t][gen_k[t]] = req.attempt
           gen_k[t] += 1
           new_eps += 1
@@ -306,7 +340,8 @@ def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, lo
       "this_run": {"new_episodes": new_eps, "attempts": sum(tried.values()), "failed": failed_run,
                    "wall_s": round(wall, 3),
                    "episodes_per_s": round(new_eps / wall, 3) if wall > 0 else None,
-                   "num_envs": num_envs, "backend": src.backend},
+                   "num_envs": num_envs, "backend": src.backend,
+                   "profile": _profile(src, gen_s, committer)},
       "num_shards": len(manifest["shards"]), "bytes": size,
       "bytes_per_episode": size // max(1, manifest["num_episodes"]),
   }
@@ -316,6 +351,16 @@ def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, lo
       f"{wall:.1f} s ({summary['this_run']['episodes_per_s']} ep/s), source={src.name}"
       + (" (SYNTHETIC)" if src.synthetic else ""))
   return summary
+
+
+def _profile(src, gen_s, committer) -> dict:
+  """Seconds per phase of this run: source calls (and the source's own split when it keeps one),
+  summed writer-thread time (pack + zarr), and time the generator waited for the writers."""
+  out = {"source_s": round(gen_s, 3), "write_busy_s": round(committer.busy_s, 3),
+         "write_wait_s": round(committer.wait_s, 3), "writers": committer.workers}
+  for k, v in getattr(src, "timings", {}).items():
+    out[f"source_{k}" + ("" if k == "batches" else "_s")] = round(v, 3)
+  return out
 
 
 def main(argv=None) -> int:
@@ -330,6 +375,8 @@ def main(argv=None) -> int:
   p.add_argument("--backend", default="auto", choices=BACKENDS)
   p.add_argument("--source", default="auto", choices=SOURCES,
                  help="auto: the simulator when available, else the synthetic test source")
+  p.add_argument("--executor", default="auto", choices=EXECUTORS,
+                 help="simulator executor (auto: physics on warp / a GPU, else kinematic)")
   p.add_argument("--no-rgb", dest="store_rgb", action="store_false", help="do not store RGB frames")
   p.add_argument("--shard-size", type=int, default=32, help="episodes per shard (commit unit)")
   p.add_argument("--no-progress", dest="progress", action="store_false")
@@ -337,7 +384,8 @@ def main(argv=None) -> int:
   try:
     generate(a.out, tasks=a.tasks, episodes_per_task=a.episodes_per_task, partition=a.partition,
              seed=a.seed, num_envs=a.num_envs, backend=a.backend, source=a.source,
-             store_rgb=a.store_rgb, shard_size=a.shard_size, progress=a.progress)
+             store_rgb=a.store_rgb, shard_size=a.shard_size, progress=a.progress,
+             executor=a.executor)
   except (GenError, store.DatasetError, schema.SchemaError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2

@@ -1,6 +1,6 @@
 """ONE compiled rollout for every task, policy and executor: reset, then (act -> execute -> evaluate)
 as a `lax.scan` with a done mask, written for ONE env and batched by the single vmap of
-`make_rollout`.
+`make_rollout` (the executor step is batched, see below).
 
 Mixed-task batches. Every task returns the same pytrees (`vimajax.tasks.base`: `Episode` with
 MAX_GOALS goal slots, MAX_OBJECTS object slots, NUM_PARAMS task parameters and a PromptSpec of
@@ -16,13 +16,13 @@ actions (bonus 2, VIMA's demo; the value read at construction, so follow_motion 
 generation passes bonus_steps=0 and construction_limit=False. The scan runs `TaskSet.max_steps`
 steps; an env whose limit is smaller is masked as done.
 
-Executors apply an `Action` to one env and expose object poses:
+Executors take a BATCH step (see the section below): the per-env parts (policy, task checks,
+reset) are written for ONE env and vmapped in `batched_rollout`; the executor alone sees the batch.
 * `KinematicExecutor` (tests, CPU): ideal suction pick-place (`vimajax.tasks.kinematic`) and a
   kinematic spatula push (`vimajax.tasks.sweeps.kinematic_push`) with the task's constraint check
   at `num_sub` blade positions. It says nothing about the real primitives.
-* `PhysicsExecutor`: `vimajax.primitives.pick_place` / `push` in the MJX world; the task's
-  constraint check runs on the settled poses only (the primitives do not expose the in-motion
-  hook yet).
+* `PhysicsExecutor`: `vimajax.primitives.batch_run` (pick_place, then push) in the MJX world, JAX or
+  Warp (env b is world b); the constraint check runs on the settled poses only.
 Observers (what a learned policy sees: `observer(episode, pos, quat, exec_state) -> models.Images`)
 live in `vimajax.policy` (CpuObserver for CPU tests, WarpObserver for the GPU).
 """
@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from vimajax.layout import SPATULA
+from vimajax.layout import SPATULA, SUCTION
 from vimajax.policy import Obs, Policy, PromptObs
 from vimajax.tasks import TaskError, get_task, task_config
 from vimajax.tasks import base, kinematic
@@ -136,19 +136,35 @@ class TaskSet:
 
 
 # ------------------------------------------------------------------------------ executors
+# An executor applies one Action per env to a BATCH: `execute(es [B], episodes [B], actions [B],
+# live bool [B], states [B], check) -> (es [B], states [B])`, where envs with ~live stand still and
+# `check(episode, state, pos, quat)` (one env) is the task's in-motion constraint check. `reset(episode,
+# world_id)` and `poses(es)` are on ONE env (vmapped by the rollout). The batch form lets the
+# physics executor run each primitive as one while_loop over the whole batch (early exit), which
+# MJX-Warp needs: its contact buffer is shared by all worlds and cannot pass through a vmapped
+# while_loop or lax.cond.
+def _where(take, a, b):
+  """Per env (leading axis B) select of pytrees: a where take, else b."""
+  def one(x, y):
+    t = take.reshape(take.shape + (1,) * (x.ndim - take.ndim))
+    return jnp.where(t, x, y)
+  return jax.tree.map(one, a, b)
+
+
 @dataclasses.dataclass(frozen=True)
 class KinematicExecutor:
   """Ideal executor (no physics); exec state = (obj_pos [S, 3], obj_quat [S, 4])."""
 
   num_sub: int = 16  # blade positions at which a push runs the constraint check
 
-  def reset(self, episode: Episode):
+  def reset(self, episode: Episode, world_id=0):
+    del world_id  # no shared buffers
     return base.initial_object_pose(episode.layout)
 
   def poses(self, es):
     return es
 
-  def execute(self, es, episode: Episode, action: Action, state, check):
+  def execute_one(self, es, episode: Episode, action: Action, state, check):
     from vimajax.tasks import sweeps
     pos, quat = es
     lay = episode.layout
@@ -156,35 +172,52 @@ class KinematicExecutor:
     movable = lay.active & ~lay.fixed
     traj = sweeps.kinematic_push(pos, movable, action.pose0_position, action.pose1_position,
                                  self.num_sub)
-    pst = jax.lax.fori_loop(0, self.num_sub, lambda j, s: check(s, traj[j], quat), state)
+    pst = jax.lax.fori_loop(0, self.num_sub, lambda j, s: check(episode, s, traj[j], quat), state)
     push = lay.ee == SPATULA
     sel = lambda a, b: jax.tree.map(lambda x, y: jnp.where(push, x, y), a, b)
     return (sel(traj[-1], sp), sel(quat, sq)), sel(pst, state)
 
+  def execute(self, es, episodes, actions, live, states, check):
+    es2, st2 = jax.vmap(lambda e, ep, a, s: self.execute_one(e, ep, a, s, check))(
+        es, episodes, actions, states)
+    return _where(live, es2, es), _where(live, st2, states)
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class PhysicsExecutor:
-  """MJX primitives; exec state = `vimajax.world.WorldState`."""
+  """MJX primitives (`vimajax.primitives.batch_run`); exec state = `vimajax.world.WorldState`.
+
+  Each step runs the pick-place loop over the batch, then the push loop; an env takes part in the
+  one of its end effector only (the others get a NaN action, which a primitive rejects before its
+  first physics step, so they stand still and cost nothing). The task's constraint check runs on
+  the settled poses only (the primitives do not expose an in-motion hook)."""
 
   world: object  # vimajax.world.World
   primitive_config: object = None  # vimajax.primitives.PrimitiveConfig (default when None)
+  ees: tuple = (SUCTION, SPATULA)  # end effectors in use (make_rollout sets the TaskSet's)
 
-  def reset(self, episode: Episode):
-    return self.world.reset(episode.layout)
+  def reset(self, episode: Episode, world_id=0):
+    """world_id: the env's index in the batch (MJX-Warp keeps one contact buffer for all worlds
+    and `World.contacts` keeps the rows of this id)."""
+    return self.world.reset(episode.layout, world_id=world_id)
 
   def poses(self, es):
     return self.world.object_poses(es)
 
-  def execute(self, es, episode: Episode, action: Action, state, check):
+  def execute(self, es, episodes, actions, live, states, check):
     from vimajax import primitives as prim
     cfg = self.primitive_config or prim.PrimitiveConfig()
-    a = dict(pose0_position=action.pose0_position, pose0_rotation=action.pose0_rotation,
-             pose1_position=action.pose1_position, pose1_rotation=action.pose1_rotation)
-    st = jax.lax.cond(episode.layout.ee == SPATULA,
-                      lambda s: prim.push(self.world, s, a, cfg)[0],
-                      lambda s: prim.pick_place(self.world, s, a, cfg)[0], es)
-    pos, quat = self.world.object_poses(st)
-    return st, check(state, pos, quat)
+    ee = episodes.layout.ee
+    for kind, which in (("pick_place", SUCTION), ("push", SPATULA)):
+      if which not in self.ees:
+        continue
+      on = live & (ee == which)
+      a = {k: jnp.where(on.reshape(-1, 1), getattr(actions, k), jnp.nan)
+           for k in ("pose0_position", "pose0_rotation", "pose1_position", "pose1_rotation")}
+      es = prim.batch_run(self.world, es, a, kind, cfg)[0]
+    pos, quat = jax.vmap(self.world.object_poses)(es)
+    st2 = jax.vmap(check)(episodes, states, pos, quat)
+    return es, _where(live, st2, states)
 
 
 # ------------------------------------------------------------------------------ the rollout
@@ -205,47 +238,80 @@ class Records:
   limit: jnp.ndarray  # int32 [] the env's step limit
 
 
-def rollout(taskset: TaskSet, policy: Policy, executor, episode: Episode, prompt: PromptObs | None,
-            key, *, observer=None, include_oracle_goals: bool = False) -> Records:
-  """ONE env: reset (with the action-less evaluation of §9.3), then `taskset.max_steps` scan
-  steps of act -> clip -> execute -> evaluate; done = success | failure | step limit."""
-  if policy.needs_images and observer is None:
-    raise TaskError(f"policy {policy.name!r} needs images: pass an observer")
-  limit = taskset.limit(episode.task_id)
-  es = executor.reset(episode)
+@struct.dataclass
+class _Carry:
+  """Rollout state of one env between steps."""
+  es: object  # executor state
+  ts: base.TaskState
+  pc: object  # policy carry
+  done: jnp.ndarray
+  succ: jnp.ndarray
+  fail: jnp.ndarray
+  steps: jnp.ndarray
+
+
+def _start(taskset, policy, executor, include, episode, prompt, env_index) -> _Carry:
+  """ONE env: reset with the action-less evaluation of §9.3."""
+  es = executor.reset(episode, env_index)
   pos, quat = executor.poses(es)
   ts = taskset.init_state(episode)
-  ts, _, _ = taskset.evaluate(episode, ts, pos, quat, include_oracle_goals)
-  pc = policy.init_carry(episode, prompt)
-  check = lambda s, p, q: taskset.constraint_check(episode, s, p, q)
+  ts, _, _ = taskset.evaluate(episode, ts, pos, quat, include)
   f = jnp.asarray(False)
+  return _Carry(es, ts, policy.init_carry(episode, prompt), f, f, f, jnp.zeros((), jnp.int32))
 
-  def body(carry, k):
-    es, ts, pc, done, succ, fail, steps = carry
-    pos, quat = executor.poses(es)
-    images = observer(episode, pos, quat, es) if policy.needs_images else None
-    obs = Obs(pos, quat, ts, episode.layout.ee, steps, images)
-    pc2, a = policy.act(pc, obs, k)
-    a = base.clip_action(a)
-    es2, ts2 = executor.execute(es, episode, a, ts, check)
-    pos2, quat2 = executor.poses(es2)
-    ts2, s, fl = taskset.evaluate(episode, ts2, pos2, quat2, include_oracle_goals)
-    keep = lambda old, new: jax.tree.map(lambda o, n: jnp.where(done, o, n), old, new)
-    es2, ts2, pc2 = keep(es, es2), keep(ts, ts2), keep(pc, pc2)
-    succ2, fail2 = jnp.where(done, succ, s), jnp.where(done, fail, fl)
-    steps2 = steps + (~done).astype(jnp.int32)
-    done2 = done | succ2 | fail2 | (steps2 >= limit)
-    p2, q2 = executor.poses(es2)
-    rec = (a, ~done, succ2, fail2, p2, q2)
-    return (es2, ts2, pc2, done2, succ2, fail2, steps2), rec
 
-  init = (es, ts, pc, f, f, f, jnp.zeros((), jnp.int32))
-  keys = jax.random.split(key, taskset.max_steps)
-  (es, ts, pc, done, succ, fail, steps), (a, acted, s, fl, p, q) = jax.lax.scan(body, init, keys)
-  return Records(action=a, acted=acted, success=s, failure=fl,
-                 obj_pos=jnp.concatenate([pos[None], p]), obj_quat=jnp.concatenate([quat[None], q]),
-                 final_success=succ, final_failure=fail, steps=steps,
-                 truncated=~succ & ~fail & (steps >= limit), limit=limit)
+def _act(policy, executor, observer, episode, c: _Carry, key):
+  """ONE env: observe and act. -> (policy carry, clipped Action)."""
+  pos, quat = executor.poses(c.es)
+  images = observer(episode, pos, quat, c.es) if policy.needs_images else None
+  pc2, a = policy.act(c.pc, Obs(pos, quat, c.ts, episode.layout.ee, c.steps, images), key)
+  return pc2, base.clip_action(a)
+
+
+def _finish_step(taskset, executor, include, episode, c: _Carry, pc2, es2, ts2, limit):
+  """ONE env: evaluate after the step; an env done before it keeps its carry."""
+  pos2, quat2 = executor.poses(es2)
+  ts2, s, fl = taskset.evaluate(episode, ts2, pos2, quat2, include)
+  keep = lambda old, new: jax.tree.map(lambda o, n: jnp.where(c.done, o, n), old, new)
+  ts2, pc2 = keep(c.ts, ts2), keep(c.pc, pc2)
+  succ2, fail2 = jnp.where(c.done, c.succ, s), jnp.where(c.done, c.fail, fl)
+  steps2 = c.steps + (~c.done).astype(jnp.int32)
+  done2 = c.done | succ2 | fail2 | (steps2 >= limit)
+  return c.replace(es=es2, ts=ts2, pc=pc2, done=done2, succ=succ2, fail=fail2, steps=steps2)
+
+
+def batched_rollout(taskset: TaskSet, policy: Policy, executor, episodes: Episode, prompts, keys,
+                    *, observer=None, include_oracle_goals: bool = False) -> Records:
+  """A BATCH (leading axis B): reset, then `taskset.max_steps` scan steps of act -> clip ->
+  execute -> evaluate; done = success | failure | step limit. Everything per env is written for
+  ONE env and vmapped here; only the executor takes the batch (see the executors above). Env b
+  gets world id b. prompts: PromptObs [B] or None; keys [B]."""
+  if policy.needs_images and observer is None:
+    raise TaskError(f"policy {policy.name!r} needs images: pass an observer")
+  inc = include_oracle_goals
+  n = episodes.task_id.shape[0]
+  limit = jax.vmap(taskset.limit)(episodes.task_id)
+  c0 = jax.vmap(functools.partial(_start, taskset, policy, executor, inc))(
+      episodes, prompts, jnp.arange(n, dtype=jnp.int32))
+  pos0, quat0 = jax.vmap(executor.poses)(c0.es)
+  check = taskset.constraint_check
+  step_keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, taskset.max_steps))(keys), 0, 1)
+
+  def body(c, k):
+    pc2, a = jax.vmap(functools.partial(_act, policy, executor, observer))(episodes, c, k)
+    es2, ts2 = executor.execute(c.es, episodes, a, ~c.done, c.ts, check)
+    c2 = jax.vmap(functools.partial(_finish_step, taskset, executor, inc))(
+        episodes, c, pc2, es2, ts2, limit)
+    p2, q2 = jax.vmap(executor.poses)(c2.es)
+    return c2, (a, ~c.done, c2.succ, c2.fail, p2, q2)
+
+  c, (a, acted, s, fl, p, q) = jax.lax.scan(body, c0, step_keys)
+  t1 = lambda x: jnp.swapaxes(x, 0, 1)  # [T, B, ...] -> [B, T, ...]
+  return Records(action=jax.tree.map(t1, a), acted=t1(acted), success=t1(s), failure=t1(fl),
+                 obj_pos=jnp.concatenate([pos0[:, None], t1(p)], 1),
+                 obj_quat=jnp.concatenate([quat0[:, None], t1(q)], 1),
+                 final_success=c.succ, final_failure=c.fail, steps=c.steps,
+                 truncated=~c.succ & ~c.fail & (c.steps >= limit), limit=limit)
 
 
 def make_sampler(taskset: TaskSet):
@@ -256,7 +322,14 @@ def make_sampler(taskset: TaskSet):
 def make_rollout(taskset: TaskSet, policy: Policy, executor, *, observer=None,
                  include_oracle_goals: bool = False):
   """The batched rollout, compiled once per batch shape: (episodes [B], prompts [B] or None,
-  keys [B]) -> Records [B]. The only vmap over envs."""
-  one = functools.partial(rollout, taskset, policy, executor, observer=observer,
-                          include_oracle_goals=include_oracle_goals)
-  return jax.jit(jax.vmap(one))
+  keys [B]) -> Records [B]."""
+  if isinstance(executor, PhysicsExecutor):
+    from vimajax import primitives as prim
+    ees = tuple(sorted({int(t.ee) for t in taskset.tasks}))
+    cfg = executor.primitive_config or prim.PrimitiveConfig()
+    if hasattr(prim, "with_model"):  # host work (model-derived gains) done here, outside any trace
+      w = executor.world
+      cfg = prim.with_model(cfg, w.m, w.ix.arm_dof)
+    executor = dataclasses.replace(executor, ees=ees, primitive_config=cfg)
+  return jax.jit(functools.partial(batched_rollout, taskset, policy, executor, observer=observer,
+                                   include_oracle_goals=include_oracle_goals))

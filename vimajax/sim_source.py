@@ -3,27 +3,30 @@
 For a batch of `schema.EpisodeRequest`s: sample each episode from `episode_key(task, level, attempt,
 seed)` (the request's partition -> level), run the ORACLE through the one compiled rollout of
 `vimajax.rollout` in data-generation mode (include_oracle_goals=True, bonus_steps=0,
-construction_limit=False), then on the host render the observation frames at reset and after every
-executed step from the recorded object poses, and the prompt assets of the episode's PromptSpec
-(object / scene images, as `policy.build_prompts` does), with `vimajax.render.CpuRenderer`.
-Everything in `schema.SOURCE_FIELDS` is returned with the synthetic source's shapes and dtypes; the
-writer (`data.store.pack_episode`) derives the object views (`data.objects`), prompt pieces and
-action bins from them.
+construction_limit=False), then render the observation frames at reset and after every executed
+step from the recorded object poses, and the prompt assets of the episode's PromptSpec (object /
+scene images, as `policy.build_prompts` does).
 
-Executors: "kinematic" (idealised pick-place / push, the CPU default) or "physics" (MJX primitives,
-the default when JAX runs on a GPU). The executor is part of `source.name` ("sim-kinematic" /
-"sim-physics"), which gen stores in the dataset identity / manifest and summary.
-Rendering is always the CPU renderer here (the WarpRenderer path is not wired in yet).
+Backends (`backend`): "jax" (MJX-JAX world, `render.CpuRenderer` on the host, object views cut on
+the host by the writer) or "warp" (MJX-Warp world sized for `num_envs`, `render.WarpRenderer` on the
+device in chunks of `num_envs` images, object views cut on the device by
+`data.objects.object_views_jax`, bit-identical to the host rule); "auto" = warp when JAX runs on a
+GPU, else jax. Executors: "kinematic" (idealised pick-place / push, the CPU default) or "physics"
+(MJX primitives, the default for warp and on a GPU). The executor is part of `source.name`
+("sim-kinematic" / "sim-physics"), which gen stores in the dataset identity.
 
+Only the frames and assets an episode uses are rendered and kept; the image fields of the output are
+`PerEpisode` views that pad one episode on access, so a 16k-env batch fits in host memory.
 Batches are padded to `num_envs` (copies of the last request, discarded) and a program compiled for
-a task set also serves any subset of it (gen's later rounds), so one program serves every round;
-each env's result depends only on its own request.
+a task set also serves any subset of it; each env's result depends only on its own request.
+`timings` accumulates seconds per phase (rollout = oracle + physics, render, host) for benchmarks.
 """
 from __future__ import annotations
 
-import concurrent.futures
+import collections
 import functools
 import os
+import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; read when mujoco is imported
 
@@ -35,17 +38,26 @@ from vimajax.data import schema
 from vimajax.layout import SEG_FIRST_OBJECT
 
 EXECUTORS = ("kinematic", "physics")
+BACKENDS = ("auto", "jax", "warp")
+VIEW_KEYS = ("bbox", "crop", "mask", "index")
 
 
 class SimSourceError(ValueError):
   """Bad simulator-source arguments."""
 
 
+def resolve_impl(backend: str) -> str:
+  """World impl of a backend name: "warp" | "jax" ("auto": warp on a GPU)."""
+  if backend not in BACKENDS:
+    raise SimSourceError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
+  if backend == "auto":
+    return "warp" if jax.default_backend() == "gpu" else "jax"
+  return backend
+
+
 def default_executor(backend: str) -> str:
-  """'physics' on GPU backends (warp, or auto/jax with JAX on a GPU), else 'kinematic'."""
-  if backend == "warp":
-    return "physics"
-  return "physics" if jax.default_backend() == "gpu" else "kinematic"
+  """'physics' on the warp backend or a GPU, else 'kinematic'."""
+  return "physics" if resolve_impl(backend) == "warp" or jax.default_backend() == "gpu" else "kinematic"
 
 
 def world_qpos(world, layout, pos, quat):
@@ -56,6 +68,37 @@ def world_qpos(world, layout, pos, quat):
   return world.reset_qpos(layout).at[jnp.asarray(world.ix.slot_qpos)].set(slots)
 
 
+class PerEpisode:
+  """An image field of a source batch: compact rows [M, ...] and, per episode, the row of each of
+  its leading slots. `x[b]` is episode b padded to `item_shape` with `fill` (what `np.stack` of the
+  padded episodes would hold at b, without the memory); slices and `np.asarray(x)` stack."""
+
+  def __init__(self, rows: np.ndarray, index: list, item_shape: tuple, fill=0):
+    self.rows, self.index, self.item_shape, self.fill = rows, index, tuple(item_shape), fill
+    self.dtype = rows.dtype
+
+  @property
+  def shape(self):
+    return (len(self.index),) + self.item_shape
+
+  def __len__(self):
+    return len(self.index)
+
+  def __getitem__(self, b):
+    if isinstance(b, slice):
+      return np.stack([self[i] for i in range(len(self))[b]]) if len(range(len(self))[b]) else \
+          np.zeros((0,) + self.item_shape, self.dtype)
+    out = np.full(self.item_shape, self.fill, self.dtype)
+    idx = self.index[b]
+    if len(idx):
+      out[:len(idx)] = self.rows[np.asarray(idx)]
+    return out
+
+  def __array__(self, dtype=None, copy=None):
+    out = self[:]
+    return out if dtype is None else out.astype(dtype)
+
+
 class SimSource(schema.EpisodeSource):
   """Oracle demonstrations from the simulator (see module docstring)."""
   synthetic = False
@@ -63,41 +106,37 @@ class SimSource(schema.EpisodeSource):
   def __init__(self, cfg: schema.DataConfig, num_envs: int, backend: str = "auto",
                executor: str | None = None):
     super().__init__(cfg, num_envs, backend)
+    self.impl = resolve_impl(backend)
     executor = executor or default_executor(backend)
     if executor not in EXECUTORS:
       raise SimSourceError(f"unknown executor {executor!r}; valid: {', '.join(EXECUTORS)}")
     self.executor = executor
     self.name = f"sim-{executor}"
-    self._world = None
-    self._pool = None
-    self._renderer = None
+    self._world = self._renderer = None
     self._programs = {}
+    self.timings = collections.Counter()
 
   # ------------------------------------------------------------------ lazily built pieces
   @property
   def world(self):
     if self._world is None:
       from vimajax.world import World, WorldConfig
-      self._world = World(WorldConfig())
+      n = self.num_envs if self.impl == "warp" else 1
+      self._world = World(WorldConfig(impl=self.impl, num_envs=n))
     return self._world
 
-  def _render(self, layout, qpos, mode):
-    """Host render on the renderer's private thread (its GL context lives there)."""
-    if self._pool is None:
-      from vimajax.render import CpuRenderer
-      self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="sim-source-render")
-      self._renderer = self._pool.submit(CpuRenderer, self.world, self.cfg.height,
-                                         self.cfg.width).result()
-    out = self._pool.submit(self._renderer.render_one, layout, qpos, mode).result()
-    rgb = np.stack([out["rgb"][v] for v in schema.VIEWS])
-    seg = np.stack([out["segm"][v] for v in schema.VIEWS])
-    return rgb, seg
+  @property
+  def renderer(self):
+    if self._renderer is None:
+      from vimajax import sim_render
+      cls = sim_render.WarpItems if self.impl == "warp" else sim_render.CpuItems
+      self._renderer = cls(self.world, self.num_envs, self.cfg)
+    return self._renderer
 
   def close(self):
-    if self._pool is not None:
-      self._pool.submit(self._renderer.close).result()
-      self._pool.shutdown()
-      self._pool = self._renderer = None
+    if self._renderer is not None:
+      self._renderer.close()
+      self._renderer = None
 
   def _program(self, names: tuple[str, ...], level: str):
     """(taskset, sampler, rollout, qpos_fn) for one task set and level, built once."""
@@ -109,10 +148,7 @@ class SimSource(schema.EpisodeSource):
       from vimajax import rollout as R
       from vimajax.policy import oracle_policy
       ts = R.TaskSet(names, level, bonus_steps=0, construction_limit=False)
-      if self.executor == "kinematic":
-        ex = R.KinematicExecutor()
-      else:
-        ex = R.PhysicsExecutor(self.world)
+      ex = R.KinematicExecutor() if self.executor == "kinematic" else R.PhysicsExecutor(self.world)
       roll = R.make_rollout(ts, oracle_policy(ts), ex, include_oracle_goals=True)
       w = self.world
       qpos = jax.jit(jax.vmap(jax.vmap(functools.partial(world_qpos, w), (None, 0, 0))))
@@ -133,6 +169,7 @@ class SimSource(schema.EpisodeSource):
     level = levels.pop()
     names = tuple(sorted({r.task for r in requests}, key=schema.TASK_NAMES.index))
     ts, sampler, roll, qpos_fn = self._program(names, level)
+    t0 = time.perf_counter()
     padded = requests + [requests[-1]] * (self.num_envs - len(requests))
     keys = jnp.stack([episode_key(r.task, level, r.attempt, r.seed) for r in padded])
     tids = jnp.asarray([ts.task_id(r.task) for r in padded], jnp.int32)
@@ -142,18 +179,25 @@ class SimSource(schema.EpisodeSource):
     qpos = qpos_fn(eps.layout, rec.obj_pos, rec.obj_quat)  # [B, T + 1, nq]
     host = lambda t: jax.tree.map(np.asarray, jax.device_get(t))
     eps, rec, qpos = host(eps), host(rec), np.asarray(qpos)
-    out = [self._one(ts, jax.tree.map(lambda x: x[b], eps), jax.tree.map(lambda x: x[b], rec),
-                     qpos[b]) for b in range(len(requests))]
-    res = {k: np.stack([e[k] for e in out]) for k in schema.SOURCE_FIELDS}
-    res["prompt"] = [e["prompt"] for e in out]
-    return res
+    t1 = time.perf_counter()
+    self.timings["rollout"] += t1 - t0
+    n = len(requests)
+    per = [self._plan_one(ts, jax.tree.map(lambda x: x[b], eps), jax.tree.map(lambda x: x[b], rec))
+           for b in range(n)]
+    t2 = time.perf_counter()
+    out = self._assemble(per, eps, qpos)
+    self.timings["render"] += self.renderer.last_render_s
+    self.timings["host"] += (t2 - t1) + (time.perf_counter() - t2 - self.renderer.last_render_s)
+    self.timings["batches"] += 1
+    return out
 
-  def _one(self, ts, ep, rec, qpos) -> dict:
-    """One host episode + its Records -> the SOURCE_FIELDS of one episode."""
+  def _plan_one(self, ts, ep, rec) -> dict:
+    """One host episode + its Records -> its small SOURCE_FIELDS and the images it needs."""
     from vimajax.tasks import prompts as pr
     cfg = self.cfg
     specs = schema.field_specs(schema.DataConfig(**{**cfg.to_json(), "store_rgb": True}))
-    e = {k: np.zeros(specs[k].shape, specs[k].dtype) for k in schema.SOURCE_FIELDS}
+    small = [k for k in schema.SOURCE_FIELDS if k not in _IMAGE_FIELDS]
+    e = {k: np.zeros(specs[k].shape, specs[k].dtype) for k in small}
     lay = ep.layout
     S = cfg.max_objects
     if lay.active.shape[0] != S:
@@ -165,16 +209,11 @@ class SimSource(schema.EpisodeSource):
     e["success"], e["num_steps"], e["ee"] = ok, steps, int(lay.ee)
     e["obj_type"], e["obj_texture"], e["obj_size"] = lay.obj_type, lay.texture, lay.size
     e["obj_fixed"], e["obj_active"] = lay.fixed, lay.active
-    # actions (as executed: clipped) and per-step flags
     n = min(steps, rec.acted.shape[0])
-    for k in schema.ACTION_KEYS:
+    for k in schema.ACTION_KEYS:  # actions as executed (clipped) and per-step flags
       e[k][:n] = getattr(rec.action, k)[:n]
     e["step_success"][:n] = rec.success[:n] & rec.acted[:n]
     e["step_failure"][:n] = rec.failure[:n] & rec.acted[:n]
-    # observation frames at reset and after every executed step
-    if bool(ep.ok):
-      for t in range(n + 1):
-        e["rgb"][t], e["seg"][t] = self._render(lay, qpos[t], "obs")
     # prompt and its assets, one slot per distinct placeholder in order of first use
     prompt = ts.prompt(ep) if bool(ep.ok) else ""
     spec = ep.prompt
@@ -187,18 +226,64 @@ class SimSource(schema.EpisodeSource):
     if len(order) > cfg.max_assets:
       raise SimSourceError(f"{len(order)} prompt images > max_assets={cfg.max_assets}")
     e["asset_name"][:], e["asset_type"][:], e["asset_obj_ids"][:] = -1, schema.ASSET_NONE, -1
+    assets = []
     for a, nm in enumerate(order):
       p = by_name[nm]
       kind = int(spec.kind[p])
       pl = jax.tree.map(lambda x: x[p], spec.layout)
       e["asset_name"][a] = schema.placeholder_id(nm)
       e["asset_type"][a] = schema.ASSET_OBJECT if kind == pr.OBJECT else schema.ASSET_SCENE
-      e["asset_rgb"][a], e["asset_seg"][a] = self._render(pl, None, pr.KIND_NAMES[kind])
       ids = SEG_FIRST_OBJECT + np.flatnonzero(pl.active)
       e["asset_obj_ids"][a, :len(ids)] = ids
-    e = {k: np.asarray(e[k], specs[k].dtype).reshape(specs[k].shape) for k in schema.SOURCE_FIELDS}
-    e["prompt"] = prompt
+      assets.append((pl, pr.KIND_NAMES[kind], e["asset_obj_ids"][a].copy()))
+    # observation frames at reset and after every executed step (none for a failed sampling)
+    e["_frames"] = n + 1 if bool(ep.ok) else 0
+    e["_frame_ids"] = np.where(lay.active, SEG_FIRST_OBJECT + np.arange(S), -1)
+    e["_assets"], e["prompt"] = assets, prompt
     return e
+
+  def _assemble(self, per, eps, qpos) -> dict:
+    """Render every needed image in one pass -> the batch dict (images as PerEpisode views)."""
+    cfg = self.cfg
+    items, owners = [], []  # (layout, qpos or None, mode, ids); owner (b, "frame"|"asset", j)
+    for b, e in enumerate(per):
+      lay = jax.tree.map(lambda x: x[b], eps.layout)
+      for t in range(e["_frames"]):
+        items.append((lay, qpos[b, t], "obs", e["_frame_ids"]))
+        owners.append((b, 0, t))
+      for a, (pl, mode, ids) in enumerate(e["_assets"]):
+        items.append((pl, None, mode, ids))
+        owners.append((b, 1, a))
+    frame_rgb = cfg.store_rgb or not self.renderer.device_views
+    out = self.renderer.render(items, need_rgb=[o[1] == 1 or frame_rgb for o in owners])
+    idx = [([], []) for _ in per]
+    for i, (b, which, _) in enumerate(owners):
+      idx[b][which].append(i)
+    F, P, V, S, C = cfg.t_max + 1, cfg.max_assets, len(schema.VIEWS), cfg.max_objects, cfg.crop
+    H, W = cfg.height, cfg.width
+    fr = [i[0] for i in idx]
+    asr = [i[1] for i in idx]
+    res = {k: np.stack([e[k] for e in per]) for k in per[0]
+           if k in schema.SOURCE_FIELDS and k not in _IMAGE_FIELDS}
+    res["prompt"] = [e["prompt"] for e in per]
+    rgb_rows = out["rgb_row"]
+    res["seg"] = PerEpisode(out["seg"], fr, (F, V, H, W))
+    res["asset_seg"] = PerEpisode(out["seg"], asr, (P, V, H, W))
+    res["asset_rgb"] = PerEpisode(out["rgb"], [[rgb_rows[i] for i in r] for r in asr], (P, V, H, W, 3))
+    if frame_rgb:
+      res["rgb"] = PerEpisode(out["rgb"], [[rgb_rows[i] for i in r] for r in fr], (F, V, H, W, 3))
+    if self.renderer.device_views:
+      shapes = {"bbox": (V, S, 4), "crop": (V, S, C, C, 3), "mask": (V, S), "index": (V, S)}
+      for k in VIEW_KEYS:
+        fill = -1 if k == "index" else 0
+        res[f"obj_{k}" if k != "mask" else "obj_mask"] = PerEpisode(out[k], fr, (F,) + shapes[k], fill)
+        name = {"bbox": "asset_bbox", "crop": "asset_crop", "mask": "asset_obj_mask",
+                "index": "asset_obj_index"}[k]
+        res[name] = PerEpisode(out[k], asr, (P,) + shapes[k], fill)
+    return res
+
+
+_IMAGE_FIELDS = ("rgb", "seg", "asset_rgb", "asset_seg")
 
 
 def make_episode_source(cfg: schema.DataConfig, num_envs: int, backend: str = "auto",

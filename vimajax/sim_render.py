@@ -1,0 +1,137 @@
+"""Rendering a list of images for the simulator source (`vimajax.sim_source`).
+
+An *item* is one image pair (front + top) of one env: (layout, qpos [nq] or None for the layout
+poses, mode "obs" | "scene" | "object", obj_ids int [S] for its object view). Two renderers share
+`render(items, need_rgb) -> dict`:
+  seg      uint8 [M, V, H, W]      every item
+  rgb      uint8 [R, V, H, W, 3]   only the items with need_rgb (compact)
+  rgb_row  list[int] [M]           row of item i in rgb, -1 where not kept
+  bbox / crop / mask / index       [M, V, S, ...] object views (only when `device_views`)
+* `CpuItems`: `render.CpuRenderer` one item at a time on a private thread (its GL context lives
+  there); the writer cuts the object views on the host.
+* `WarpItems`: `render.WarpRenderer` on the device, items in chunks of `num_envs` (the render
+  context's world count), one compiled program per mode group; object views by
+  `data.objects.object_views_jax` on the device (bit-identical to the host rule).
+`last_render_s` is the wall time of the last call (for the benchmark profile).
+"""
+from __future__ import annotations
+
+import concurrent.futures
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+VIEWS = ("front", "top")
+VIEW_BATCH = 256  # images per lax.map step of the device object views (bounds their memory)
+
+
+class CpuItems:
+  device_views = False
+
+  def __init__(self, world, num_envs, cfg):
+    from vimajax.render import CpuRenderer
+    self.world, self.cfg = world, cfg
+    self._pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="sim-render")
+    self._r = self._pool.submit(CpuRenderer, world, cfg.height, cfg.width).result()
+    self.last_render_s = 0.0
+
+  def close(self):
+    self._pool.submit(self._r.close).result()
+    self._pool.shutdown()
+
+  def render(self, items, need_rgb):
+    t0 = time.perf_counter()
+    H, W, V = self.cfg.height, self.cfg.width, len(VIEWS)
+    seg = np.zeros((len(items), V, H, W), np.uint8)
+    keep = [i for i, n in enumerate(need_rgb) if n]
+    rgb = np.zeros((len(keep), V, H, W, 3), np.uint8)
+    row = [-1] * len(items)
+    for r, i in enumerate(keep):
+      row[i] = r
+    for i, (lay, qpos, mode, _) in enumerate(items):
+      out = self._pool.submit(self._r.render_one, lay, qpos, mode).result()
+      seg[i] = np.stack([out["segm"][v] for v in VIEWS])
+      if row[i] >= 0:
+        rgb[row[i]] = np.stack([out["rgb"][v] for v in VIEWS])
+    self.last_render_s = time.perf_counter() - t0
+    return dict(seg=seg, rgb=rgb, rgb_row=row)
+
+
+class WarpItems:
+  device_views = True
+
+  def __init__(self, world, num_envs, cfg):
+    from vimajax.render import WarpRenderer
+    self.world, self.cfg, self.n = world, cfg, num_envs
+    self.r = WarpRenderer(world, num_envs, cfg.height, cfg.width)
+    self._fns = {}
+    self.last_render_s = 0.0
+
+  def close(self):
+    pass
+
+  def _fn(self, mode):
+    if mode not in self._fns:
+      from mujoco import mjx
+      from vimajax.data.objects import object_view_jax
+      w, S, C = self.world, self.cfg.max_objects, self.cfg.crop
+
+      def state(lay, qpos, at_layout):
+        st = w.reset(lay)
+        q = jnp.where(at_layout, st.data.qpos, qpos)
+        return st.replace(data=mjx.kinematics(w.model(st), st.data.replace(qpos=q)))
+
+      def views(args):
+        img, sg, ids = args  # [V, H, W, 3], [V, H, W], [S]
+        out = [object_view_jax(img[v], sg[v], ids, S, C) for v in range(len(VIEWS))]
+        return {k: jnp.stack([o[k] for o in out]) for k in out[0]}
+
+      def fn(lays, qpos, at_layout, ids):
+        states = jax.vmap(state)(lays, qpos, at_layout)
+        out = self.r.render(states, mode)
+        rgb = jnp.stack([out["rgb"][v] for v in VIEWS], 1)
+        seg = jnp.stack([out["segm"][v] for v in VIEWS], 1)
+        v = jax.lax.map(views, (rgb, seg, ids), batch_size=min(VIEW_BATCH, rgb.shape[0]))
+        return dict(rgb=rgb, seg=seg, **v)
+
+      self._fns[mode] = jax.jit(fn)
+    return self._fns[mode]
+
+  def render(self, items, need_rgb):
+    t0 = time.perf_counter()
+    M, V, S = len(items), len(VIEWS), self.cfg.max_objects
+    H, W, C = self.cfg.height, self.cfg.width, self.cfg.crop
+    seg = np.zeros((M, V, H, W), np.uint8)
+    keep = [i for i, n in enumerate(need_rgb) if n]
+    rgb = np.zeros((len(keep), V, H, W, 3), np.uint8)
+    row = [-1] * M
+    for r, i in enumerate(keep):
+      row[i] = r
+    vw = dict(bbox=np.zeros((M, V, S, 4), np.int16), crop=np.zeros((M, V, S, C, C, 3), np.uint8),
+              mask=np.zeros((M, V, S), bool), index=np.full((M, V, S), -1, np.int8))
+    # "obs" and "scene" draw the same way; "object" hides plane and table
+    groups = {"obs": [i for i, it in enumerate(items) if it[2] != "object"],
+              "object": [i for i, it in enumerate(items) if it[2] == "object"]}
+    nq = self.world.m.nq
+    for mode, sel in groups.items():
+      for s in range(0, len(sel), self.n):
+        chunk = sel[s:s + self.n]
+        pad = chunk + [chunk[-1]] * (self.n - len(chunk))
+        lays = jax.tree.map(lambda *x: np.stack(x), *[items[i][0] for i in pad])
+        qpos = np.stack([np.zeros(nq, np.float32) if items[i][1] is None else items[i][1]
+                         for i in pad]).astype(np.float32)
+        at_layout = np.asarray([items[i][1] is None for i in pad])
+        ids = np.stack([np.asarray(items[i][3], np.int32) for i in pad])
+        out = jax.device_get(self._fn(mode)(lays, qpos, at_layout, ids))
+        m = len(chunk)
+        ch = np.asarray(chunk)
+        seg[ch] = out["seg"][:m]
+        for k in vw:
+          vw[k][ch] = out[k][:m]
+        rows = [(j, row[i]) for j, i in enumerate(chunk) if row[i] >= 0]
+        if rows:
+          rgb[[r for _, r in rows]] = out["rgb"][[j for j, _ in rows]]
+    self.last_render_s = time.perf_counter() - t0
+    return dict(seg=seg, rgb=rgb, rgb_row=row, **vw)
