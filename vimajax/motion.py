@@ -31,27 +31,42 @@ class PrimitiveConfig:
   v_fast: float = 2.4  # m/s, free descent and lift
   v_slow: float = 0.4  # m/s, final approach to a contact
   v_up: float = 2.4  # m/s, lifts and retreats
-  slow_zone: float = 0.03  # m above the expected contact where descent slows
+  slow_zone: float = 0.015  # m above the expected contact kept by the hover height
+  hover: float = 0.015  # m above the slow zone where the tip waits until it is over its target
+  align_tol: float = 0.001  # m: tip within this of the target xy before the final descent
   clearance: float = 0.03  # m kept between the carried bottom and every object top
-  retreat: float = 0.08  # m above the highest object where the retreat ends
-  joint_speed: tuple = (6.0, 6.0, 6.0, 12.0, 12.0, 20.0)  # rad/s caps for the column blends
+  lift_clear: float = 0.01  # m the held object rises before the move across starts
+  swing_speed: float = 0.03  # m/s: the held object swings slower than this before the descent
+  retreat: float = 0.03  # m above the highest object where the retreat ends
+  joint_speed: tuple = (9.0, 9.0, 9.0, 15.0, 15.0, 24.0)  # rad/s caps for the column blends
   min_blend_steps: int = 20
   push_speed: float = 0.6  # m/s, cruise speed of the push
   push_accel: float = 6.0  # m/s^2 speeding up behind the objects
   push_decel: float = 2.5  # m/s^2 slowing down: below friction (0.5 g) so objects stop with it
   settle_speed: float = 5e-3
   release_spin: float = 0.1  # rad/s: release once the held object turns slower than this ...
+  release_speed: float = 0.02  # m/s: ... and moves slower than this (no bounce on release) ...
   release_wait: int = 12  # ... or after this many steps resting on the surface
   place_lift: float = 0.001  # m above the tip height at touch where the place holds
   # Velocity feed-forward (s): joint damping / kp, so a position servo has no velocity lag.
   # Empty: read from the world's model.
   lead: tuple = ()
+  # Acceleration feed-forward: arm mass matrix / kp (36 values, row-major) at a mid-workspace
+  # pose, and d(tool yaw)/dq (6) there, for the held object's yaw inertia. Empty: from the model.
+  accel_ff: tuple = ()
+  yaw_jac: tuple = ()
+  obj_inertia: float = 1.0  # kg m^2 about z of a held object (VIMA's URDF value, spec 3.3)
+  kp: tuple = (1.0,) * 6  # actuator gains (from the model)
+  ff_clip: float = 0.05  # rad: bound of the acceleration feed-forward per joint
+  z_accel: float = 60.0  # m/s^2: bound of the commanded vertical acceleration
+  contact_decel: float = 10.0  # m/s^2: braking towards an expected contact, down to v_slow
 
 
 @struct.dataclass
 class Sense:
   """What the controller reads each step (one env; S object slots)."""
   tip_z: jnp.ndarray  # [] tool-tip height
+  tip_xy: jnp.ndarray  # [2] tool-tip position
   tip_slot: jnp.ndarray  # int32 [] a slot the tip touches, -1 if none
   tip_any: jnp.ndarray  # bool [] tip touches anything (ground included)
   held: jnp.ndarray  # int32 [] held slot, -1 if none
@@ -72,8 +87,11 @@ class Ctrl:
   u: jnp.ndarray  # [] blend progress 0..1 (smoothed with min-jerk); push: metres pushed
   v: jnp.ndarray  # [] push speed (m/s)
   z: jnp.ndarray  # [] commanded tool-tip height
+  vz: jnp.ndarray  # [] its rate (m/s)
+  down: jnp.ndarray  # bool [] the final descent of the stage has begun (latched)
   q_start: jnp.ndarray  # [6]
   q_ref: jnp.ndarray  # [6] previous joint reference (for the velocity feed-forward)
+  q_ref2: jnp.ndarray  # [6] the one before (for the acceleration feed-forward)
   grasped: jnp.ndarray  # bool []
   done: jnp.ndarray  # bool []
   failed: jnp.ndarray  # bool []
@@ -156,10 +174,15 @@ class Plan:
 
 def plan_pick_place(cfg: PrimitiveConfig, action: dict, q_start) -> Plan:
   a, bad = clip_action(action)
-  yaw0 = kin.quat_xyzw_to_yaw(a["pose0_rotation"])
-  yaw1 = kin.quat_xyzw_to_yaw(a["pose1_rotation"])
-  col0, ok0 = _column(cfg, a["pose0_position"], yaw0, q_start)
-  col1, ok1 = _column(cfg, a["pose1_position"], yaw1, col0[0])
+  # The cup is round: only the turn pose1 - pose0 matters (§1.6 step 8), not the yaw at the pick.
+  # Picking at the tool's current yaw and turning by the wrapped difference spares the wrist up to
+  # pi of rotation before the pick and keeps the carried turn within pi.
+  _, r_now = kin.fk_tool_tip(q_start)
+  yaw_now = jnp.arctan2(r_now[1, 0], r_now[0, 0])
+  turn = kin.wrap_angle(kin.quat_xyzw_to_yaw(a["pose1_rotation"]) -
+                        kin.quat_xyzw_to_yaw(a["pose0_rotation"]))
+  col0, ok0 = _column(cfg, a["pose0_position"], yaw_now, q_start)
+  col1, ok1 = _column(cfg, a["pose1_position"], yaw_now + turn, col0[0])
   return Plan(PICK, col0, col1, jnp.zeros((cfg.push_waypoints, 6)), a["pose0_position"],
               a["pose1_position"], _blend_steps(cfg, q_start, col0[0]),
               _blend_steps(cfg, col0[0], col1[0]), ok0 & ok1 & ~bad)
@@ -189,17 +212,41 @@ def plan_push(cfg: PrimitiveConfig, action: dict, q_start) -> Plan:
 ST_APPROACH, ST_CARRY, ST_PLACE, ST_RETREAT, ST_DONE = 0, 1, 2, 3, 4
 
 
+def _track(cfg, c, target, h_contact):
+  """Commanded tip height one step on toward `target`, with the speed and acceleration bounded
+  (a step in speed would kick the servos), arriving at rest, and going down no faster than
+  v_slow + the braking speed for `h_contact` m above the expected contact. -> (z [], vz [])."""
+  a, dt = cfg.z_accel, cfg.dt
+  err = target - c.z
+  cap = jnp.where(err < 0, jnp.minimum(
+      cfg.v_fast, jnp.sqrt(cfg.v_slow ** 2 + 2 * cfg.contact_decel * jnp.maximum(h_contact, 0.0))),
+      cfg.v_up)
+  v_des = jnp.sign(err) * jnp.minimum(cap, jnp.sqrt(2 * a * jnp.abs(err)))
+  vz = jnp.clip(v_des, c.vz - a * dt, c.vz + a * dt)
+  z = c.z + vz * dt
+  over = (target - z) * err <= 0  # reached or passed: stop on it
+  z = jnp.where(over, target, z)
+  return z, (z - c.z) / dt
+
+
+def _aligned(cfg, u, tip_xy, xy):
+  """The blend is done and the tip is within `align_tol` of xy: the final descent may start
+  (a contact made on the way in would grasp, or push, off-centre)."""
+  return (u >= 1.0) & (jnp.linalg.norm(tip_xy - xy) < cfg.align_tol)
+
+
 def _approach(cfg, plan, c, sn, floor):
-  """Stage A: blend to column 0 while descending once clear. -> (u, z, ctrl)."""
+  """Stage A: blend to column 0 while descending to the hover height, then (aligned) down.
+  -> (u, z, vz, ctrl)."""
   u = jnp.minimum(c.u + 1.0 / plan.blend0, 1.0)
   top0 = _top_at(sn, plan.xy0, -1)
-  v = jnp.where(c.z > top0 + cfg.slow_zone, cfg.v_fast, cfg.v_slow) * cfg.dt
   clear = _max_top(sn, -1) + cfg.clearance
-  z = jnp.where((u >= 1.0) | (c.z - v >= clear), jnp.maximum(c.z - v, floor), c.z)
-  rise = jnp.minimum(c.z + cfg.v_fast * cfg.dt, clear)  # started low: climb before crossing
-  z = jnp.where((c.z < clear) & (u < 1.0), rise, z)
+  hover = jnp.maximum(top0 + cfg.slow_zone + cfg.hover, clear)
+  down = c.down | _aligned(cfg, u, sn.tip_xy, plan.xy0)
+  target = jnp.where(down, floor, jnp.maximum(hover, floor))
+  z, vz = _track(cfg, c, target, c.z - top0)
   q = c.q_start + (_at_height(cfg, plan.col0, z) - c.q_start) * _minjerk(u)
-  return u, z, q
+  return u, z, vz, down, q
 
 
 def _control_pick_place(cfg: PrimitiveConfig, plan: Plan, c: Ctrl, sn: Sense):
@@ -207,29 +254,33 @@ def _control_pick_place(cfg: PrimitiveConfig, plan: Plan, c: Ctrl, sn: Sense):
   nxt = lambda **kw: c.replace(t=c.t + 1, steps=c.steps + 1, **kw)
   floor = jnp.float32(cfg.column[-1])
   # A: approach and descend until the tip touches anything.
-  ua, za, qa = _approach(cfg, plan, c, sn, floor)
+  ua, za, vza, dna, qa = _approach(cfg, plan, c, sn, floor)
   touch = sn.tip_any
   attach = (c.stage == ST_APPROACH) & touch & (sn.tip_slot >= 0)
   # B: lift until clear, blend to column 1, descend until the held object touches.
   hold = jnp.maximum(sn.tip_z - sn.held_bottom, 0.005)
   clear_b = _max_top(sn, sn.held) + hold + cfg.clearance
-  go = (c.u > 0.0) | (c.z >= clear_b - 1e-3)  # once clear, the blend never stops
+  lifted = sn.held_bottom >= _max_top(sn, sn.held) + cfg.lift_clear
+  go = (c.u > 0.0) | lifted  # once started, the blend never stops
   ub = jnp.where(go, jnp.minimum(c.u + 1.0 / plan.blend1, 1.0), c.u)
   top1 = _top_at(sn, plan.xy1, sn.held)
-  v_dn = jnp.where(sn.held_bottom > top1 + cfg.slow_zone, cfg.v_fast, cfg.v_slow) * cfg.dt
-  up = jnp.minimum(c.z + cfg.v_up * cfg.dt, cfg.top_height)
-  down = jnp.where((ub >= 1.0) | (c.z - v_dn >= clear_b), jnp.maximum(c.z - v_dn, floor), c.z)
-  zb = jnp.where(ub < 0.5, up, down)
+  # Carried at the hover height over the place point (at least clear of every object), then,
+  # once over it, down until the held object touches.
+  hover = jnp.maximum(top1 + hold + cfg.slow_zone + cfg.hover, clear_b)
+  dnb = c.down | (_aligned(cfg, ub, sn.tip_xy, plan.xy1) & (sn.speed < cfg.swing_speed))
+  target = jnp.where(dnb, floor, hover)
+  zb, vzb = _track(cfg, c, target, sn.held_bottom - top1)
   sb = _minjerk(ub)
   qb = (1 - sb) * _at_height(cfg, plan.col0, zb) + sb * _at_height(cfg, plan.col1, zb)
   placed = (c.u >= 1.0) & sn.held_touch
   lost = sn.held < 0  # nothing held: go back up over the pick point (§1.6 step 7)
   # PLACE: resting on the surface, hold still until the object stops turning (its VIMA inertia
   # of 1 kg m^2 would keep any spin after release), then release.
-  release = (c.stage == ST_PLACE) & ((sn.held_spin < cfg.release_spin) | (c.t >= cfg.release_wait))
+  still = (sn.held_spin < cfg.release_spin) & (sn.speed < cfg.release_speed) & (c.t >= 2)
+  release = (c.stage == ST_PLACE) & (still | (c.t >= cfg.release_wait))
   # C: retreat above every object, wait for the objects to settle.
   z_ret = jnp.minimum(_max_top(sn, -1) + cfg.retreat, cfg.top_height)
-  zc = jnp.minimum(c.z + cfg.v_up * cfg.dt, jnp.maximum(z_ret, c.z))
+  zc, vzc = _track(cfg, c, jnp.maximum(z_ret, c.z), 1.0)
   sc = _minjerk(c.u)
   qc = (1 - sc) * _at_height(cfg, plan.col0, zc) + sc * _at_height(cfg, plan.col1, zc)
   finished = (c.z >= z_ret - 1e-4) & (sn.speed < cfg.settle_speed) & (c.t >= 2)
@@ -248,7 +299,10 @@ def _control_pick_place(cfg: PrimitiveConfig, plan: Plan, c: Ctrl, sn: Sense):
   z_rest = sn.tip_z + cfg.place_lift  # hold where it touched: pressing on would tilt it
   z = jnp.where(st == ST_APPROACH, za, jnp.where(st == ST_CARRY, jnp.where(placed, z_rest, zb),
                                                  jnp.where(st == ST_PLACE, c.z, zc)))
-  c2 = nxt(stage=new, u=u, z=z, done=new == ST_DONE,
+  vz = jnp.where(st == ST_APPROACH, jnp.where(touch, 0.0, vza), jnp.where(st == ST_CARRY, jnp.where(placed, 0.0, vzb),
+                                                  jnp.where(st == ST_PLACE, 0.0, vzc)))
+  down = jnp.where(new != st, False, jnp.where(st == ST_APPROACH, dna, dnb))
+  c2 = nxt(stage=new, u=u, z=z, vz=vz, down=down, done=new == ST_DONE,
            grasped=c.grasped | ((st == ST_CARRY) & (sn.held >= 0)))
   c2 = c2.replace(t=jnp.where(new != st, 0, c2.t))
   return c2, ctrl, attach, jnp.maximum(sn.tip_slot, 0), release
@@ -257,7 +311,7 @@ def _control_pick_place(cfg: PrimitiveConfig, plan: Plan, c: Ctrl, sn: Sense):
 def _control_push(cfg: PrimitiveConfig, plan: Plan, c: Ctrl, sn: Sense):
   """One control step of the push. Same outputs as control_pick_place (never attaches)."""
   floor = jnp.float32(cfg.push_height)
-  ua, za, qa = _approach(cfg, plan, c, sn, floor)
+  ua, za, vza, dna, qa = _approach(cfg, plan, c, sn, floor)
   down = (za <= floor + 1e-6) & (ua >= 1.0)
   # P: push along the segment waypoints: trapezoidal speed along the straight line.
   length = plan.blend1
@@ -274,7 +328,7 @@ def _control_push(cfg: PrimitiveConfig, plan: Plan, c: Ctrl, sn: Sense):
   qp = (1 - f) * plan.seg[i] + f * plan.seg[i + 1]
   # C: lift over the end point and settle.
   z_ret = jnp.minimum(_max_top(sn, -1) + cfg.retreat, cfg.push_top_height)
-  zc = jnp.minimum(c.z + cfg.v_up * cfg.dt, jnp.maximum(z_ret, c.z))
+  zc, vzc = _track(cfg, c, jnp.maximum(z_ret, c.z), 1.0)
   qc = _at_height(cfg, plan.col1, zc)
   finished = (c.z >= z_ret - 1e-4) & (sn.speed < cfg.settle_speed) & (c.t >= 2)
 
@@ -285,7 +339,10 @@ def _control_push(cfg: PrimitiveConfig, plan: Plan, c: Ctrl, sn: Sense):
                             jnp.where(finished, ST_DONE, st)))
   u = jnp.where(st == ST_APPROACH, jnp.where(down, 0.0, ua), jnp.where(st == ST_CARRY, dist, c.u))
   z = jnp.where(st == ST_APPROACH, za, jnp.where(st == ST_CARRY, floor, zc))
-  c2 = c.replace(stage=new, u=u, z=z, v=jnp.where(st == ST_CARRY, v, 0.0), done=new == ST_DONE,
+  vz = jnp.where(st == ST_APPROACH, jnp.where(touch, 0.0, vza), jnp.where(st == ST_CARRY, 0.0, vzc))
+  c2 = c.replace(stage=new, u=u, z=z, vz=vz, down=(st == ST_APPROACH) & dna & ~down,
+                 v=jnp.where(st == ST_CARRY, v, 0.0),
+                 done=new == ST_DONE,
                  t=c.t + 1, steps=c.steps + 1)
   c2 = c2.replace(t=jnp.where(new != st, 0, c2.t))
   no = jnp.asarray(False)
@@ -297,7 +354,14 @@ def _feed_forward(core):
     c2, q, att, slot, rel = core(cfg, plan, c, sn)
     lead = jnp.asarray(cfg.lead, q.dtype) if cfg.lead else jnp.zeros_like(q)
     ctrl = q + lead * (q - c.q_ref) / cfg.dt
-    return c2.replace(q_ref=q), ctrl, att, slot, rel
+    if cfg.accel_ff:  # position servo: kp (ctrl - q) must supply M qdd; a held object adds I J J^T
+      acc = (q - 2.0 * c.q_ref + c.q_ref2) / (cfg.dt * cfg.dt)
+      kff = jnp.asarray(cfg.accel_ff, q.dtype).reshape(6, 6)
+      jy = jnp.asarray(cfg.yaw_jac, q.dtype)
+      obj = jnp.where(sn.held >= 0, cfg.obj_inertia, 0.0) * jnp.outer(jy, jy) / jnp.asarray(
+          cfg.kp, q.dtype)[:, None]
+      ctrl = ctrl + jnp.clip((kff + obj) @ acc, -cfg.ff_clip, cfg.ff_clip)
+    return c2.replace(q_ref=q, q_ref2=c.q_ref), ctrl, att, slot, rel
   control.__doc__ = core.__doc__
   return control
 
@@ -309,6 +373,7 @@ control_push = _feed_forward(_control_push)
 def init_ctrl(plan: Plan, q_start, tip_z, top_height) -> Ctrl:
   z = jnp.minimum(jnp.maximum(tip_z, 0.0), top_height)
   return Ctrl(stage=jnp.asarray(ST_APPROACH, jnp.int32), t=jnp.asarray(0, jnp.int32),
-              u=jnp.float32(0.0), v=jnp.float32(0.0), z=jnp.asarray(z, jnp.float32), q_start=q_start, q_ref=q_start,
+              u=jnp.float32(0.0), v=jnp.float32(0.0), z=jnp.asarray(z, jnp.float32), vz=jnp.float32(0.0),
+              down=jnp.asarray(False), q_start=q_start, q_ref=q_start, q_ref2=q_start,
               grasped=jnp.asarray(False), done=~plan.ok, failed=~plan.ok,
               steps=jnp.asarray(0, jnp.int32))

@@ -31,6 +31,11 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from vimajax import ik
+from vimajax import kinematics as kin
 
 from vimajax.motion import (PICK, POS_HIGH, POS_LOW, PUSH, Ctrl, Plan, PrimitiveConfig,  # noqa: F401
                             Sense, clip_action, control_pick_place, control_push, init_ctrl,
@@ -54,9 +59,9 @@ def _half_height(quat, size):
   return 0.5 * jnp.sum(jnp.abs(r2) * size, -1)
 
 
-def make_sense(pos, quat, size, active, contacts, held, tip_z, speed, spin, bad) -> Sense:
+def make_sense(pos, quat, size, active, contacts, held, tip, speed, spin, bad) -> Sense:
   """Sense from raw arrays: slot pos [S, 3], quat [S, 4], size [S, 3], active [S], the
-  entity contact matrix [S + 2, S + 2] (0 ground, 1 tool, 2 + i slot i), held slot, tip z,
+  entity contact matrix [S + 2, S + 2] (0 ground, 1 tool, 2 + i slot i), held slot, tip pos [3],
   max object speed, angular speed of each slot [S], non-finite flag."""
   half = _half_height(quat, size)
   top = jnp.where(active, pos[:, 2] + half, -1.0)
@@ -65,8 +70,9 @@ def make_sense(pos, quat, size, active, contacts, held, tip_z, speed, spin, bad)
   tip_slot = jnp.where(slot_hit.any(), jnp.argmax(slot_hit), -1).astype(jnp.int32)
   h = jnp.maximum(held, 0)
   held_touch = (held >= 0) & contacts[2 + h].at[1].set(False).any()
+  tip_z = tip[2]
   held_bottom = jnp.where(held >= 0, pos[h, 2] - half[h], tip_z - 0.005)
-  return Sense(tip_z=tip_z, tip_slot=tip_slot, tip_any=tip_row.any(),
+  return Sense(tip_z=tip_z, tip_xy=tip[:2], tip_slot=tip_slot, tip_any=tip_row.any(),
                held=jnp.asarray(held, jnp.int32), held_touch=held_touch, held_bottom=held_bottom,
                held_spin=jnp.where(held >= 0, spin[h], 0.0),
                xy=pos[:, :2], top=top, radius=0.5 * jnp.linalg.norm(size[:, :2], axis=-1),
@@ -77,9 +83,9 @@ def sense(world, state) -> Sense:
   pos, quat = world.object_poses(state)
   d = state.data
   bad = ~(jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel)))
-  tip_z = world.tool_tip_pose(state)[0][2]
+  tip = world.tool_tip_pose(state)[0]
   return make_sense(pos, quat, state.layout.size, state.layout.active, world.contacts(state),
-                    state.held, tip_z, world.max_object_speed(state),
+                    state.held, tip, world.max_object_speed(state),
                     jnp.linalg.norm(d.qvel[world.ix.slot_dof[:, 3:]], axis=-1), bad)
 
 
@@ -102,9 +108,50 @@ def _suction(world, st, attach, slot, release):
 
 
 def with_model(cfg: PrimitiveConfig, m, arm_dof) -> PrimitiveConfig:
-  """Takes dt and the feed-forward lead (damping / kp) from a compiled MuJoCo model."""
-  lead = cfg.lead or tuple(float(x) for x in m.dof_damping[arm_dof] / m.actuator_gainprm[:6, 0])
-  return dataclasses.replace(cfg, dt=float(m.opt.timestep), lead=lead)
+  """Takes dt, the gains, the velocity feed-forward lead (damping / kp) and the acceleration
+  feed-forward (arm mass matrix / kp, tool-yaw Jacobian at a mid-workspace pose) from a compiled
+  MuJoCo model (host work, at trace time)."""
+  kp = np.asarray(m.actuator_gainprm[:6, 0], np.float64)
+  lead = cfg.lead or tuple(float(x) for x in m.dof_damping[arm_dof] / kp)
+  accel_ff, yaw_jac = cfg.accel_ff, cfg.yaw_jac
+  if not accel_ff:
+    mm, jy = _arm_inertia(m, tuple(int(i) for i in arm_dof))
+    accel_ff = tuple(float(x) for x in (mm / kp[:, None]).ravel())
+    yaw_jac = tuple(float(x) for x in jy)
+  return dataclasses.replace(cfg, dt=float(m.opt.timestep), lead=lead, accel_ff=accel_ff,
+                             yaw_jac=yaw_jac, kp=tuple(float(x) for x in kp))
+
+
+_INERTIA_CACHE = {}
+
+
+def _arm_inertia(m, arm_dof):
+  """Arm block of the mass matrix [6, 6] and d(tool yaw)/dq [6] at the tip over (0.5, 0, 0.15)."""
+  key = (id(m), arm_dof)
+  if key not in _INERTIA_CACHE:
+    q, _, _, _ = ik.solve(np.array([0.5, 0.0, 0.15], np.float32), 0.0,
+                          np.asarray(ik_home(), np.float32), wrap=False)
+    q = np.asarray(q, np.float64)
+    d = mujoco.MjData(m)
+    d.qpos[:] = m.qpos0
+    d.qpos[np.asarray(m.jnt_qposadr)[np.asarray(m.dof_jntid)[list(arm_dof)]]] = q
+    mujoco.mj_forward(m, d)
+    full = np.zeros((m.nv, m.nv))
+    mujoco.mj_fullM(m, d, full)
+    yaw = lambda qq: _tool_yaw(qq)
+    jy = np.asarray(jax.jacfwd(yaw)(jnp.asarray(q, jnp.float32)), np.float64)
+    _INERTIA_CACHE[key] = (full[np.ix_(arm_dof, arm_dof)], jy)
+  return _INERTIA_CACHE[key]
+
+
+def _tool_yaw(q):
+  _, r = kin.fk_tool_tip(q)
+  return jnp.arctan2(r[1, 0], r[0, 0])
+
+
+def ik_home():
+  from vimajax import scene
+  return scene.HOME_QPOS
 
 
 KINDS = {"pick_place": (plan_pick_place, control_pick_place),
