@@ -176,7 +176,7 @@ def run_level(level: str, policy_factory, *, episodes_per_task: int = 200, num_e
 def evaluate(levels, policy: str = "oracle", checkpoint: str | None = None, *,
              episodes_per_task: int = 200, num_envs: int = 64, out: str | None = None,
              variant: str | None = None, executor: str = "kinematic", paper_size: str | None = None,
-             tasks=None, seed: int = EVAL_SEED, log=print) -> dict:
+             tasks=None, seed: int = EVAL_SEED, log=print, backend: str = "auto") -> dict:
   """The protocol over `levels` (names or a spec string); writes tables under `out` if given."""
   levels = parse_levels(levels) if isinstance(levels, str) else [parse_levels(l)[0] for l in levels]
   variant = variants.check_variant(variant)
@@ -189,7 +189,7 @@ def evaluate(levels, policy: str = "oracle", checkpoint: str | None = None, *,
   if checkpoint:
     ag = load_checkpoint(checkpoint)
     method, size = ag["method"], paper_size or ag["size"]
-    ex = _executor(executor)
+    ex = _executor(executor, num_envs, backend)
     observer, prompt_builder = agent_io(ag, ex, num_envs, variant)
     like = observer.like()
     factory = lambda ts: pol.model_policy(ag["model"], ag["params"], like, ts.max_steps)
@@ -197,9 +197,9 @@ def evaluate(levels, policy: str = "oracle", checkpoint: str | None = None, *,
   elif policy == "oracle":
     if variant in ("masked_prompt", "corrupted_prompt"):
       log(f"note: the oracle ignores the prompt, so {variant} cannot change its score")
-    factory, ex, name = pol.oracle_policy, _executor(executor), "oracle"
+    factory, ex, name = pol.oracle_policy, _executor(executor, num_envs, backend), "oracle"
   elif policy == "random":
-    factory, ex, name = (lambda ts: pol.random_policy()), _executor(executor), "random"
+    factory, ex, name = (lambda ts: pol.random_policy()), _executor(executor, num_envs, backend), "random"
   else:
     raise ProtocolError(f"unknown policy {policy!r}; valid: oracle, random (or --checkpoint DIR)")
   t0 = time.time()
@@ -221,12 +221,15 @@ def evaluate(levels, policy: str = "oracle", checkpoint: str | None = None, *,
   return summary
 
 
-def _executor(name):
+def _executor(name, num_envs: int, backend: str = "auto"):
+  """"kinematic", or a PhysicsExecutor on a world for `num_envs` worlds (backend auto: MJX-Warp
+  on a GPU, else MJX-JAX; warp sizes its shared contact buffer for the batch)."""
   if name == "kinematic":
     return "kinematic"
+  from vimajax.sim_source import resolve_impl
   from vimajax.world import World, WorldConfig
-  impl = "warp" if jax.default_backend() == "gpu" else "jax"
-  return ro.PhysicsExecutor(World(WorldConfig(impl=impl)))
+  impl = resolve_impl(backend)
+  return ro.PhysicsExecutor(World(WorldConfig(impl=impl, num_envs=num_envs if impl == "warp" else 1)))
 
 
 # ------------------------------------------------------------------------------ learned agents
@@ -261,18 +264,26 @@ def agent_io(ag: dict, executor, num_envs: int, variant: str | None):
   """-> (observer for the rollout, prompt_builder(episodes, taskset, keys) -> PromptObs [B])."""
   from vimajax.world import World, WorldConfig
   spec = ag["spec"]
-  world = executor.world if isinstance(executor, ro.PhysicsExecutor) else World(WorldConfig())
-  cpu = pol.CpuObserver(World(WorldConfig()) if world.config.impl != "jax" else world,
-                        spec.obs_slots, spec.objects, spec.frames)
-  observer = cpu
-  if world.config.impl == "warp":
+  if isinstance(executor, ro.PhysicsExecutor):
+    world = executor.world
+  else:
+    world = World(WorldConfig())
+  if world.config.impl == "warp":  # GPU: observations and prompt images by the warp ray tracer
+    from vimajax.data.schema import DataConfig
     from vimajax.render import WarpRenderer
+    from vimajax.sim_render import WarpItems
     observer = pol.WarpObserver(WarpRenderer(world, num_envs), spec.obs_slots, spec.objects,
                                 spec.frames)
+    prompts_obs = pol.ItemsObserver(WarpItems(world, num_envs, DataConfig()), spec.objects,
+                                    spec.frames)
+  else:
+    cpu = pol.CpuObserver(world, spec.obs_slots, spec.objects, spec.frames)
+    observer = prompts_obs = cpu
   transform = variants.prompt_transform(variant, ag["lm_name"])
 
   def prompt_builder(episodes, ts, keys):
-    p = pol.build_prompts(episodes, ts, ag["tokenizer"], cpu, max_items=spec.max_prompt_items,
+    p = pol.build_prompts(episodes, ts, ag["tokenizer"], prompts_obs,
+                          max_items=spec.max_prompt_items,
                           prompt_slots=spec.prompt_slots, transform=transform, keys=keys)
     return jax.tree.map(jnp.asarray, p)
 
@@ -290,6 +301,8 @@ def main(argv=None) -> int:
   p.add_argument("--out", default=None)
   p.add_argument("--variant", default=None, choices=variants.VARIANTS)
   p.add_argument("--executor", default="kinematic", choices=EXECUTORS)
+  p.add_argument("--backend", default="auto", choices=("auto", "jax", "warp"),
+                 help="physics world: MJX-JAX or MJX-Warp (auto: warp on a GPU)")
   p.add_argument("--paper-size", default=None, help="paper model size shown beside ours")
   p.add_argument("--tasks", default=None, help="comma list: only these tasks of each level")
   a = p.parse_args(argv)
@@ -297,6 +310,7 @@ def main(argv=None) -> int:
     s = evaluate(a.levels, a.policy, a.checkpoint, episodes_per_task=a.episodes_per_task,
                  num_envs=a.num_envs, out=a.out, variant=a.variant, executor=a.executor,
                  paper_size=a.paper_size, tasks=a.tasks.split(",") if a.tasks else None,
+                 backend=a.backend,
                  log=lambda m: print(m, flush=True))
   except ValueError as e:
     print(f"error: {e}", file=sys.stderr)

@@ -168,14 +168,23 @@ def _allocate(need, tried, succeeded, next_attempt, num_envs, tasks, partition, 
 def generate(out: str | Path = DEFAULT_OUT, *, tasks: str = "all", episodes_per_task: int = 4,
              partition: str = "train", seed: int = 0, num_envs: int = 16, backend: str = "auto",
              source: str = "auto", store_rgb: bool = True, shard_size: int = 32,
-             progress: bool = True, log=print, executor: str = "auto") -> dict:
-  """Generate (or resume) a dataset in `out`; returns the summary dict (also in summary.json)."""
+             progress: bool = True, log=print, executor: str = "auto",
+             source_obj: schema.EpisodeSource | None = None,
+             max_seconds: float | None = None) -> dict:
+  """Generate (or resume) a dataset in `out`; returns the summary dict (also in summary.json).
+
+  source_obj: an already built source (benchmarks reuse its compiled programs; its name must match
+  `source`'s). max_seconds: stop after the source call that passes this wall time, with every found
+  shard committed; the dataset stays incomplete (complete False) and a rerun resumes it."""
   if episodes_per_task < 1 or num_envs < 1 or shard_size < 1:
     raise GenError("episodes_per_task, num_envs and shard_size must be >= 1")
   partition = canonical_partition(partition)
   task_list = resolve_tasks(tasks, partition)
   cfg = schema.DataConfig(store_rgb=store_rgb)
-  src = make_source(source, cfg, num_envs, backend, executor)
+  if source_obj is not None and source_obj.num_envs < num_envs:
+    raise GenError(f"source_obj has num_envs={source_obj.num_envs} < {num_envs}")
+  src = source_obj if source_obj is not None else make_source(source, cfg, num_envs, backend,
+                                                              executor)
   if src.synthetic:
     log(f"vimajax.gen: using the SYNTHETIC test source ({src.name}): episodes are fake, not simulated")
   identity = {"tasks": task_list, "partition": partition, "episodes_per_task": episodes_per_task,
@@ -201,7 +210,8 @@ def generate(out: str | Path = DEFAULT_OUT, *, tasks: str = "all", episodes_per_
     manifest["runs"].append({"num_envs": num_envs, "backend": backend, "started": time.time(),
                              "resumed_at_shard": len(manifest["shards"])})
     store.write_json_atomic(root / store.MANIFEST, manifest)
-    return _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, log)
+    return _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, log,
+                max_seconds)
 
 
 class _Committer:
@@ -255,7 +265,7 @@ class _Committer:
       self.wait_s += time.perf_counter() - t0
 
 
-def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, log):
+def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, log, max_seconds=None):
   from tqdm import tqdm
   tasks = plan.tasks
   last = manifest["shards"][-1]["state"] if manifest["shards"] else {}
@@ -296,6 +306,8 @@ def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, lo
         committer.submit(s, refs, counts, state)
         s += 1
         continue
+      if max_seconds is not None and time.time() - t0 > max_seconds:
+        break
       need, j = {t: 0 for t in tasks}, slots.start
       while j < plan.total:  # look ahead whole shards until the batch can be filled
         t, k = plan.slot(j)
@@ -330,14 +342,16 @@ def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, lo
     committer.close()
   bar.close()
   wall = time.time() - t0
-  manifest["complete"] = True
+  complete = s >= plan.num_shards
+  manifest["complete"] = complete
   store.write_json_atomic(root / store.MANIFEST, manifest)
   size = sum(x["bytes"] for x in manifest["shards"])
   summary = {
-      "out": str(root), "complete": True, "source": src.name, "synthetic": src.synthetic,
+      "out": str(root), "complete": complete, "source": src.name, "synthetic": src.synthetic,
       "partition": partition, "seed": seed, "tasks": tasks, "num_episodes": manifest["num_episodes"],
       "counts": manifest["counts"], "failed": manifest["failed"],
-      "this_run": {"new_episodes": new_eps, "attempts": sum(tried.values()), "failed": failed_run,
+      "this_run": {"new_episodes": new_eps,
+                   "committed_episodes": manifest["num_episodes"] - committed, "attempts": sum(tried.values()), "failed": failed_run,
                    "wall_s": round(wall, 3),
                    "episodes_per_s": round(new_eps / wall, 3) if wall > 0 else None,
                    "num_envs": num_envs, "backend": src.backend,

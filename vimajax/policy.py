@@ -201,6 +201,10 @@ class CpuObserver:
     out = self._pool.submit(self.renderer.render_one, layout, qpos, mode).result()
     return _views_to_images(out, n_slots or self.obs_slots, self.objects, self.frames, self.ids)
 
+  def batch_images(self, reqs) -> list[dict]:
+    """Host: [(layout, mode, n_slots)] -> numpy Images fields [V, ...] per request (layout poses)."""
+    return [self.host_images(lay, None, mode, n) for lay, mode, n in reqs]
+
   def qpos(self, episode, pos, quat):
     """Traced: the world qpos with active slots at the given poses (others parked)."""
     w, lay = self.world, episode.layout
@@ -224,10 +228,45 @@ class CpuObserver:
     return Images(**dict(zip(fields, out)))
 
 
+class ItemsObserver:
+  """Prompt images in ONE batched render (`vimajax.sim_render.WarpItems` on the GPU, or CpuItems):
+  `batch_images` as CpuObserver's, object views from the device when the renderer cuts them."""
+
+  def __init__(self, items, objects: bool = True, frames: bool = False):
+    from vimajax.layout import MAX_OBJECTS, SEG_FIRST_OBJECT
+    self.items, self.objects, self.frames = items, objects, frames
+    self.ids = np.asarray([SEG_FIRST_OBJECT + i for i in range(MAX_OBJECTS)], np.int32)
+
+  def batch_images(self, reqs) -> list[dict]:
+    if not reqs:
+      return []
+    need = self.frames or not self.items.device_views
+    out = self.items.render([(lay, None, mode, self.ids) for lay, mode, _ in reqs],
+                            [need] * len(reqs))
+    res = []
+    for i, (_, _, n) in enumerate(reqs):
+      rgb = out["rgb"][out["rgb_row"][i]] if need else None  # [V, H, W, 3]
+      if self.items.device_views:
+        f = {}
+        if self.objects:
+          pad = lambda x, fill=0: np.concatenate(
+              [x, np.full((x.shape[0], n - x.shape[1]) + x.shape[2:], fill, x.dtype)], 1)
+          f["crops"] = np.moveaxis(pad(out["crop"][i]), -1, -3)
+          f["bbox"] = pad(out["bbox"][i]).astype(np.int32)
+          f["obj_mask"] = pad(out["mask"][i], False)
+        if self.frames:
+          f["rgb"] = np.moveaxis(rgb, -1, 1)
+      else:
+        views = {"rgb": {v: rgb[k] for k, v in enumerate(VIEWS)},
+                 "segm": {v: out["seg"][i][k] for k, v in enumerate(VIEWS)}}
+        f = _views_to_images(views, n, self.objects, self.frames, self.ids)
+      res.append(f)
+    return res
+
+
 class WarpObserver:
   """GPU: the MJX-Warp ray tracer inside the rollout (needs PhysicsExecutor: `es` is the
-  WorldState). Per env, as `vimajax.render.WarpRenderer.render` does under its vmap.
-  UNTESTED here (no GPU on the development machine)."""
+  WorldState). Per env, as `vimajax.render.WarpRenderer.render` does under its vmap."""
 
   def __init__(self, renderer, obs_slots: int = 8, objects: bool = True, frames: bool = False):
     self.r, self.obs_slots, self.objects, self.frames = renderer, obs_slots, objects, frames
@@ -262,9 +301,10 @@ class WarpObserver:
                   rgb=st(frames) if self.frames else None)
 
 
-def build_prompts(episodes, taskset, tokenizer, observer: CpuObserver, *, max_items: int,
+def build_prompts(episodes, taskset, tokenizer, observer, *, max_items: int,
                   prompt_slots: int, transform=None, keys=None):
-  """Host: a batch of episodes -> PromptObs [B] (numpy), rendered with `observer`'s CPU renderer.
+  """Host: a batch of episodes -> PromptObs [B] (numpy); `observer` (CpuObserver or ItemsObserver)
+  renders every prompt image of the batch in one `batch_images` call.
 
   The prompt string comes from the task (`taskset.prompt`), optionally passed through
   `transform(text, key) -> text` (robustness variants), tokenised with `tokenizer`
@@ -276,7 +316,7 @@ def build_prompts(episodes, taskset, tokenizer, observer: CpuObserver, *, max_it
   from vimajax.tasks import prompts as pr
   host = jax.tree.map(np.asarray, jax.device_get(episodes))
   b = host.task_id.shape[0]
-  rows, imgs = [], []
+  rows, reqs, where = [], [], []
   for i in range(b):
     ep = jax.tree.map(lambda x: x[i], host)
     text = taskset.prompt(ep)
@@ -285,14 +325,18 @@ def build_prompts(episodes, taskset, tokenizer, observer: CpuObserver, *, max_it
     names = {pr.PLACEHOLDER_NAMES[n]: p for p, n in enumerate(ep.prompt.names) if n >= 0}
     items = tokenizer.tokenize_prompt(text, list(names))
     rows.append(make_prompt_layout(items, max_items, names))
-    per = []
     for p in range(ep.prompt.names.shape[0]):
       kind = int(ep.prompt.kind[p])
-      if ep.prompt.names[p] < 0 or kind == pr.NONE:
-        per.append(None)
-        continue
-      lay = jax.tree.map(lambda x: x[p], ep.prompt.layout)
-      per.append(observer.host_images(lay, None, pr.KIND_NAMES[kind], prompt_slots))
+      if ep.prompt.names[p] >= 0 and kind != pr.NONE:
+        lay = jax.tree.map(lambda x: x[p], ep.prompt.layout)
+        reqs.append((lay, pr.KIND_NAMES[kind], prompt_slots))
+        where.append((i, p))
+  got = observer.batch_images(reqs)  # one batched render of every prompt image
+  per_ep = [[None] * host.prompt.names.shape[1] for _ in range(b)]
+  for (i, p), f in zip(where, got):
+    per_ep[i][p] = f
+  imgs = []
+  for per in per_ep:
     full = next(x for x in per if x is not None)
     per = [x if x is not None else {k: np.zeros_like(v) for k, v in full.items()} for x in per]
     imgs.append({k: np.stack([x[k] for x in per]) for k in full})

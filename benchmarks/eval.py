@@ -1,0 +1,142 @@
+"""Wall time of the full evaluation protocol (issue 8): the oracle through L1..L4 and a VIMA agent of
+a given size (randomly initialised: the time does not depend on the weights), physics executor.
+
+    python -m benchmarks.eval --part oracle,agent --size 20M --episodes-per-task 200 \
+        --num-envs 1024 --out eval-bench                                                # GPU
+    python -m benchmarks.eval --part agent --tiny --levels L1 --tasks visual_manipulation \
+        --episodes-per-task 2 --num-envs 2 --backend warp                              # CPU smoke
+
+Each part runs `eval.protocol.evaluate` (the same code as `python -m eval.protocol`) and records
+its wall time (sampling, compile and rollouts included; per-level times in the JSON), the level
+means and the tables under `--out/<part>`. The agent is a train.bc-style run directory written
+here (config.json of `base.make_config("vima", size)` with a randomly initialised LM of the same
+architecture, and params drawn N(0, 0.02) in the model's shapes), loaded by the protocol's own
+`load_checkpoint`, so the path is the one a trained checkpoint takes. Rows go to
+benchmarks/results.csv unless --no-record.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks import results
+
+if not jax.config.jax_compilation_cache_dir:
+  jax.config.update("jax_compilation_cache_dir",
+                    os.path.join(os.path.dirname(os.path.dirname(__file__)), ".jax_cache"))
+
+PARTS = ("oracle", "agent")
+TINY = dict(embed_dim=32, n_layers=1, xattn_heads=2, sattn_heads=2, vit_width=32, vit_layers=1,
+            vit_heads=2, vit_output_dim=32, bbox_hidden=32, action_hidden=32, head_hidden=32,
+            max_prompt_len=64, dtype="float32")  # CPU smoke only (tests/test_eval.py's tiny model)
+
+
+def write_random_run(run_dir, size: str = "20M", tiny: bool = False, seed: int = 0) -> Path:
+  """A run directory (config.json + checkpoints/latest) of a randomly initialised VIMA `size`."""
+  import models
+  from train import checkpoints, train_lib
+  from train.configs import base
+  from vimajax.policy import images_like
+  run = Path(run_dir)
+  run.mkdir(parents=True, exist_ok=True)
+  c = base.make_config("vima", size)
+  if tiny:
+    c.lm.tiny = True
+    for k, v in TINY.items():
+      c.model[k] = v
+  else:
+    c.lm.random_init = True
+  (run / "config.json").write_text(c.to_json(indent=2))
+  _, model, _ = train_lib.build_model(c)
+  n, L = c.prompt_slots, c.max_prompt_items
+  z = lambda s, d=jnp.int32: jnp.zeros(s, d)
+  ex = models.Batch(
+      prompt=models.Prompt(z((1, L)), z((1, L)), z((1, L)), models.Images(
+          z((1, 2, 2, n, 3, 32, 32), jnp.uint8), z((1, 2, 2, n, 4)), z((1, 2, 2, n), bool))),
+      obs=jax.tree.map(lambda x: x[None, None], images_like(c.obs_slots, True, False)),
+      ee=z((1, 1)), actions=z((1, 1, 12)), step_mask=jnp.ones((1, 1), bool))
+  shapes = jax.eval_shape(lambda: model.init({"params": jax.random.PRNGKey(0),
+                                              "dropout": jax.random.PRNGKey(1)}, ex)["params"])
+  rng = np.random.default_rng(seed)
+  params = jax.tree.map(lambda s: jnp.asarray(0.02 * rng.standard_normal(s.shape), s.dtype), shapes)
+  n_params = sum(int(np.prod(s.shape)) for s in jax.tree.leaves(shapes))
+  ck = checkpoints.Checkpointer(run, keep_best=False, use_async=False)
+  ck.save_latest(0, {"step": jnp.asarray(0), "params": params})
+  ck.wait()
+  (run / "random_init.json").write_text(json.dumps(dict(size=size, tiny=tiny, params=n_params)))
+  return run
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(prog="python -m benchmarks.eval", description=__doc__.split("\n")[0])
+  p.add_argument("--part", default="oracle,agent", help="comma list of: " + ", ".join(PARTS))
+  p.add_argument("--levels", default="L1..L4")
+  p.add_argument("--tasks", default=None, help="comma list: only these tasks of each level")
+  p.add_argument("--episodes-per-task", type=int, default=200)
+  p.add_argument("--num-envs", type=int, default=1024)
+  p.add_argument("--size", default="20M", help="agent size (train.configs.base sizes)")
+  p.add_argument("--tiny", action="store_true", help="a tiny agent (CPU smoke)")
+  p.add_argument("--executor", default="physics", choices=("kinematic", "physics"))
+  p.add_argument("--backend", default="auto", choices=("auto", "jax", "warp"))
+  p.add_argument("--out", default=None, help="tables per part under OUT/<part>")
+  p.add_argument("--json", default=None)
+  p.add_argument("--no-record", dest="record", action="store_false")
+  a = p.parse_args(argv)
+  from eval import protocol
+  parts = [x for x in a.part.split(",") if x]
+  bad = [x for x in parts if x not in PARTS]
+  if bad or not parts:
+    print(f"error: unknown part(s) {bad}; valid: {', '.join(PARTS)}", file=sys.stderr)
+    return 2
+  tasks = a.tasks.split(",") if a.tasks else None
+  out_root = a.out or tempfile.mkdtemp(prefix="vimajax-bench-eval-")
+  report = dict(device=results.device_name(), versions=results.versions(), parts={})
+  for part in parts:
+    t0 = time.time()
+    kw = dict(episodes_per_task=a.episodes_per_task, num_envs=a.num_envs, executor=a.executor,
+              tasks=tasks, backend=a.backend, out=os.path.join(out_root, part),
+              log=lambda m: print(m, flush=True))
+    name = "oracle"
+    if part == "oracle":
+      s = protocol.evaluate(a.levels, "oracle", **kw)
+    else:
+      run = write_random_run(os.path.join(out_root, "agent-run"), a.size, a.tiny)
+      name = f"vima-{a.size}" + ("-tiny" if a.tiny else "")
+      s = protocol.evaluate(a.levels, checkpoint=str(run), **kw)
+    wall = time.time() - t0
+    lv = {k: dict(wall_s=v["wall_s"], sample_s=v["sample_s"]) for k, v in s["meta"]["levels"].items()}
+    report["parts"][part] = dict(policy=name, wall_s=wall, protocol_wall_s=s["meta"]["wall_s"],
+                                 means=s["means"], levels=lv, files=s.get("files"),
+                                 episodes_per_task=a.episodes_per_task, num_envs=a.num_envs)
+    print(f"[eval {part}] {name}: {wall:.1f} s wall (protocol {s['meta']['wall_s']:.1f} s); "
+          f"means {s['means']}", flush=True)
+    if a.record:
+      cfg = dict(levels=a.levels, episodes_per_task=a.episodes_per_task, executor=a.executor,
+                 policy=name, tasks=a.tasks or "all")
+      from vimajax.sim_source import resolve_impl
+      backend = resolve_impl(a.backend) if a.executor == "physics" else "kinematic"
+      results.append("eval", f"protocol_wall_s/{name}", s["meta"]["wall_s"], "s", backend=backend,
+                     num_envs=a.num_envs, config=cfg)
+      for level, mean in s["means"].items():
+        results.append("eval", f"level_mean/{name}/{level}", mean, "%", backend=backend,
+                       num_envs=a.num_envs, config=cfg)
+  if a.json:
+    with open(a.json, "w") as f:
+      json.dump(report, f, indent=1, default=str)
+  print(json.dumps(report, indent=1, default=str))
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,190 @@
+"""Generation throughput: successful episodes/s of `vimajax.gen` (oracle rollout, rendering, object
+views and zarr writing) at several batch sizes, with a profile split.
+
+    python -m benchmarks.gen --num-envs 512,4096,16384 --max-seconds 240          # GPU (warp)
+    python -m benchmarks.gen --backend warp --num-envs 4 --max-seconds 300 --tasks rotate  # CPU smoke
+
+Per batch size N (each with its own source, i.e. compiled programs and warp buffers for N):
+1. warm-up: one source call of N mixed-task requests (compile + run) -> `compile_s`;
+2. steady: a second identical call -> `batch_s` (and its split); with --oracle-split, the same
+   episodes through a kinematic-executor rollout (oracle + task checks, no physics; one more
+   compile) -> `oracle_only_s`, so physics ~ rollout - oracle_only_s;
+3. a real `gen.generate` run (fresh directory, same source) sized to ~`batches` source calls and
+   capped by its share of the time budget -> `episodes_per_s` = episodes COMMITTED to the zarr
+   store / wall time, and the run's profile: source rollout (oracle + physics), render (frames,
+   prompt assets, device object views), source host work, writer-thread time (pack + zarr), and
+   the time the generator waited for the writers.
+The budget (`--max-seconds`, all sizes) is split over the sizes still to run; a size whose warm-up
+alone would not fit is skipped and reported. Rows go to benchmarks/results.csv (`--no-record` to
+only print); `--json` writes everything measured.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks import results
+
+if not jax.config.jax_compilation_cache_dir:  # programs of the same shape are shared across runs
+  jax.config.update("jax_compilation_cache_dir",
+                    os.path.join(os.path.dirname(os.path.dirname(__file__)), ".jax_cache"))
+from vimajax import gen
+from vimajax.data import schema
+
+
+def _requests(tasks, partition, n, seed, start=0):
+  """n requests spread over the tasks (attempt streams from `start`)."""
+  return [schema.EpisodeRequest(tasks[i % len(tasks)], partition, start + i // len(tasks), seed)
+          for i in range(n)]
+
+
+def _timed(fn, *a):
+  t = time.perf_counter()
+  out = fn(*a)
+  return out, time.perf_counter() - t
+
+
+def oracle_only_s(src, requests) -> float:
+  """Steady seconds of the kinematic-executor oracle rollout of the same batch (no physics)."""
+  from vimajax import rollout as R
+  from vimajax.policy import oracle_policy
+  from vimajax.tasks import episode_key
+  level = requests[0].level
+  names = tuple(sorted({r.task for r in requests}, key=schema.TASK_NAMES.index))
+  ts = R.TaskSet(names, level, bonus_steps=0, construction_limit=False)
+  roll = R.make_rollout(ts, oracle_policy(ts), R.KinematicExecutor(), include_oracle_goals=True)
+  keys = jnp.stack([episode_key(r.task, level, r.attempt, r.seed) for r in requests])
+  tids = jnp.asarray([ts.task_id(r.task) for r in requests], jnp.int32)
+  eps = R.make_sampler(ts)(keys, tids)
+  jax.block_until_ready(roll(eps, None, keys))
+  _, dt = _timed(lambda: jax.block_until_ready(roll(eps, None, keys)))
+  return dt
+
+
+def bench_size(n, *, tasks, partition, backend, executor, store_rgb, budget_s, batches, root,
+               record, oracle_split=False, seed=0) -> dict:
+  t_start = time.time()
+  cfg = schema.DataConfig(store_rgb=store_rgb)
+  src = gen.make_source("sim", cfg, n, backend, executor)
+  reqs = _requests(tasks, gen.canonical_partition(partition), n, seed, start=10_000_000)
+  raw, compile_s = _timed(src.generate, reqs)
+  succ = float(np.mean(raw["success"]))
+  del raw
+  src.timings.clear()
+  raw, batch_s = _timed(src.generate, reqs)
+  steady = dict(src.timings)
+  del raw
+  oracle_s = float("nan")
+  if oracle_split:
+    try:
+      oracle_s = oracle_only_s(src, reqs)
+    except Exception as e:  # noqa: BLE001 -- a diagnostic; the benchmark goes on without it
+      print(f"[gen n={n}] oracle-only timing failed: {type(e).__name__}: {e}", file=sys.stderr)
+  left = budget_s - (time.time() - t_start)
+  n_batches = max(1, min(batches, int(left / max(batch_s, 1e-3)) - 1))
+  per_task = max(1, math.floor(n * n_batches * max(succ, 0.05) * 0.9 / len(tasks)))
+  out = os.path.join(root, f"n{n}")
+  shutil.rmtree(out, ignore_errors=True)
+  src.timings.clear()
+  summ = gen.generate(out, tasks=",".join(tasks), episodes_per_task=per_task, partition=partition,
+                      seed=seed, num_envs=n, backend=backend, source="sim", store_rgb=store_rgb,
+                      shard_size=max(32, min(256, n // 16)), progress=False, log=lambda *a: None,
+                      executor=executor, source_obj=src, max_seconds=max(1.0, left - batch_s))
+  run = summ["this_run"]
+  eps = run["committed_episodes"] / run["wall_s"]
+  prof = run["profile"]
+  cfg_row = dict(tasks=len(tasks), partition=partition, executor=src.executor, store_rgb=store_rgb,
+                 per_task=per_task, complete=summ["complete"], shard_size=max(32, min(256, n // 16)),
+                 bytes_per_episode=summ["bytes_per_episode"], writers=prof["writers"])
+  row = dict(num_envs=n, backend=src.impl, executor=src.executor, episodes_per_s=eps,
+             committed=run["committed_episodes"], wall_s=run["wall_s"], compile_s=compile_s,
+             batch_s=batch_s, batch_success=succ, steady_split=steady, oracle_only_s=oracle_s,
+             profile=prof, bytes_per_episode=summ["bytes_per_episode"], complete=summ["complete"],
+             per_task=per_task)
+  if record:
+    b = src.impl
+    results.append("gen", "successful_episodes_per_s", eps, "ep/s", backend=b, num_envs=n,
+                   config=cfg_row)
+    results.append("gen", "compile_s", compile_s, "s", backend=b, num_envs=n, config=cfg_row)
+    results.append("gen", "source_batch_s", batch_s, "s", backend=b, num_envs=n, config=cfg_row)
+    if oracle_split:
+      results.append("gen", "oracle_only_batch_s", oracle_s, "s", backend=b, num_envs=n,
+                     config=cfg_row)
+    for k in ("source_rollout_s", "source_render_s", "source_host_s", "write_busy_s",
+              "write_wait_s"):
+      if k in prof:
+        results.append("gen", f"profile_{k}", prof[k], "s", backend=b, num_envs=n, config=cfg_row)
+  print(f"[gen n={n}] {eps:.2f} successful ep/s ({run['committed_episodes']} committed in "
+        f"{run['wall_s']:.1f} s); compile {compile_s:.1f} s, batch {batch_s:.2f} s "
+        f"(oracle-only {oracle_s:.2f} s), success {succ:.3f}; profile {prof}", flush=True)
+  src.close()
+  shutil.rmtree(out, ignore_errors=True)
+  return row
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(prog="python -m benchmarks.gen", description=__doc__.split("\n")[0])
+  p.add_argument("--num-envs", default="512,4096,16384", help="comma-separated batch sizes")
+  p.add_argument("--tasks", default="all")
+  p.add_argument("--partition", default="train")
+  p.add_argument("--backend", default="auto", choices=gen.BACKENDS)
+  p.add_argument("--executor", default="auto", choices=gen.EXECUTORS)
+  p.add_argument("--no-rgb", dest="store_rgb", action="store_false", help="do not store RGB frames")
+  p.add_argument("--max-seconds", type=float, default=240.0, help="wall budget for all sizes")
+  p.add_argument("--batches", type=int, default=3, help="source calls per measured run (at most)")
+  p.add_argument("--out-root", default=None, help="where the measured datasets go (then deleted)")
+  p.add_argument("--oracle-split", action="store_true",
+                 help="also time a kinematic-executor rollout of the batch (one more compile)")
+  p.add_argument("--no-record", dest="record", action="store_false")
+  p.add_argument("--json", default=None, help="write all measurements to this JSON file")
+  a = p.parse_args(argv)
+  try:
+    sizes = [int(x) for x in a.num_envs.split(",") if x]
+    tasks = gen.resolve_tasks(a.tasks, a.partition)
+  except (ValueError, gen.GenError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  root = a.out_root or tempfile.mkdtemp(prefix="vimajax-bench-gen-")
+  t0, rows = time.time(), []
+  for i, n in enumerate(sizes):
+    left = a.max_seconds - (time.time() - t0)
+    share = left / (len(sizes) - i)
+    if rows and rows[-1].get("compile_s", 0) > left:
+      rows.append(dict(num_envs=n, skipped=f"budget: {left:.0f} s left"))
+      print(f"[gen n={n}] skipped ({left:.0f} s of the budget left)", flush=True)
+      continue
+    try:
+      rows.append(bench_size(n, tasks=tasks, partition=a.partition, backend=a.backend,
+                             executor=a.executor, store_rgb=a.store_rgb,
+                             budget_s=max(share, left if i == len(sizes) - 1 else share),
+                             batches=a.batches, root=root, record=a.record,
+                             oracle_split=a.oracle_split))
+    except Exception as e:  # noqa: BLE001 -- report and go on with the next size
+      import traceback
+      traceback.print_exc()
+      rows.append(dict(num_envs=n, error=f"{type(e).__name__}: {e}"))
+  info = dict(device=results.device_name(), versions=results.versions(), tasks=tasks,
+              store_rgb=a.store_rgb, wall_s=time.time() - t0, rows=rows)
+  if a.json:
+    with open(a.json, "w") as f:
+      json.dump(info, f, indent=1, default=float)
+  print(json.dumps(info, indent=1, default=float))
+  if a.out_root is None:
+    shutil.rmtree(root, ignore_errors=True)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
