@@ -1,58 +1,89 @@
 """Training throughput benchmark: samples/s and MFU of the BC train step, and the input pipeline.
 
-  python -m benchmarks.train                         # VIMA 2M, 20M, 200M, bf16, batch 128, t_pad 8
-  python -m benchmarks.train --sizes 20M --batch 64 --steps 30 --t-pad 16
-  python -m benchmarks.train --tiny                  # CPU check: stand-in encoders, batch 8
+  python -m benchmarks.train                  # GPU: VIMA 2M, 20M, 200M, bf16, batch 128, t_pad 8
+  python -m benchmarks.train --dataset data/real --lm-path cache/minilm --pretrained-lm
+  python -m benchmarks.train --tiny --sizes 2M --steps 3 --max-seconds 240    # CPU check
 
 Per size it appends rows to benchmarks/results.csv (benchmarks/results.py::append):
-  train_step compile_s, step_s, samples_per_s (trajectories/s), mfu (when the device's peak is
-  known), and input_pipeline samples_per_s with the pipeline's headroom over the train step.
-The train step runs on one fixed batch (made by the real pipeline from the dataset, padded to
---t-pad steps) so that it measures compute only; the pipeline is timed separately through the same
-grain iterator that training uses. FLOPs are XLA's count for the whole step (forward, backward and
-optimiser over all devices, frozen-LM gradients included) from the lowered, unpartitioned program.
-MFU = flops / (step_s * peak_bf16 * devices).
+  train_bc compile_s (trace + lower + compile), step_s, samples_per_s (trajectories/s), mfu and mfu_xla (when the device's
+  peak is known); input_pipeline samples_per_s (measured through the training iterator) and
+  headroom (pipeline rate / train-step rate; > 1 means the step never waits on input) and
+  headroom_from_batch_cost (workers / mean per-batch cost, what the workers give with a core each).
+The train step runs on one fixed batch made by the real pipeline (padded to --t-pad steps) so
+that it measures compute only; the pipeline is timed separately through the same grain iterator
+that training uses, with --workers processes.
+
+Dataset: --dataset DIR, or by default a SYNTHETIC dataset (vimajax.gen --source synthetic, the
+same shapes as simulated episodes; throughput does not depend on the pixels) written once to
+runs/bench-synthetic. Language model: by default a randomly initialised encoder of
+all-MiniLM-L6-v2's shape (`lm.random_init`; same FLOPs, no weight file; the tokenizer still comes
+from the minilm package or cache/minilm, see models.language.minilm_path); --pretrained-lm loads
+the weights.
+
+FLOPs: matmul FLOPs (2*M*N*K of every dot/conv) of the whole train step's jaxpr after dead-code
+elimination (forward, backward and optimiser; frozen-LM weight gradients, which are zeroed and so
+never computed by XLA, drop out), see benchmarks.model.matmul_flops; MFU = flops / (step_s *
+peak_bf16 * devices). XLA's cost-analysis count is recorded as mfu_xla.
+Budget: sizes run in the order given and a size is skipped once --max-seconds is spent.
 """
 from __future__ import annotations
 
 import argparse
 import functools
+import os
+import sys
 import time
 
 import jax
 import numpy as np
 
-PEAK_BF16 = {"H100": 989.4e12, "H200": 989.4e12, "A100": 312e12, "L4": 121e12, "A10G": 125e12}
+from benchmarks.results import RESULTS
+from benchmarks.model import (cpu_safe_dispatch, jaxpr_matmul_flops, peak_flops, timed_loop,
+                              xla_flops)
+
+SYNTHETIC_DIR = "runs/bench-synthetic"
 
 
-def peak_flops(device) -> float | None:
-  kind = getattr(device, "device_kind", "")
-  for k, v in PEAK_BF16.items():
-    if k in kind:
-      return v
-  return None
-
-
-def make_config(size: str, batch: int, t_pad: int, dataset: str, tiny: bool, workers: int):
+def make_config(size: str, args):
   from train.configs import base
-  values = {"batch_size": batch, "t_buckets": (t_pad,), "dataset": dataset, "progress": False,
-            "num_workers": workers, "bucket_window": 1}
-  if tiny:
-    values |= {"lm.tiny": True, "model.vit_width": 32, "model.vit_layers": 1,
-               "model.vit_heads": 2, "model.vit_output_dim": 32, "model.bbox_hidden": 32}
+  values = {"batch_size": args.batch, "t_buckets": (args.t_pad,), "dataset": args.dataset,
+            "progress": False, "num_workers": args.workers, "bucket_window": 1,
+            "lm.random_init": not args.pretrained_lm, "lm.path": args.lm_path}
+  if args.tiny:
+    values |= {"lm.tiny": True, "lm.random_init": False, "model.vit_width": 32,
+               "model.vit_layers": 1, "model.vit_heads": 2, "model.vit_output_dim": 32,
+               "model.bbox_hidden": 32}
   return base.override(base.make_config("vima", size), values)
 
 
-def bench_size(size, args, log=print) -> dict:
+def synthetic_dataset(log=print) -> str:
+  """A synthetic dataset for throughput only (written once; labelled SYNTHETIC in its manifest)."""
+  from vimajax.gen import generate
+  generate(SYNTHETIC_DIR, episodes_per_task=10, source="synthetic", num_envs=16, progress=False,
+           log=log)
+  return SYNTHETIC_DIR
+
+
+def dce_matmul_flops(jaxpr) -> int:
+  """Matmul FLOPs of a jaxpr after dead-code elimination of unused values (the plain jaxpr where
+  this jax has no dce_jaxpr)."""
+  try:
+    from jax._src.interpreters import partial_eval as pe
+    jaxpr, _ = pe.dce_jaxpr(jaxpr, [True] * len(jaxpr.outvars))
+  except Exception as e:  # noqa: BLE001 -- internal API; the count then includes dead matmuls
+    print(f"benchmarks.train: no DCE ({type(e).__name__}: {e}); FLOPs include unused values")
+  return jaxpr_matmul_flops(jaxpr)
+
+
+def bench_size(size, args, root, budget_s, log=print) -> dict:
   from benchmarks.results import append
   from train import input_pipeline as ip
   from train import optim, train_lib
-  cfg = make_config(size, args.batch, args.t_pad, args.dataset, args.tiny, args.workers)
-  root = train_lib.resolve_dataset(cfg, log)
+  cfg = make_config(size, args)
   mc, model, lm_params = train_lib.build_model(cfg)
   spec = ip.make_spec(cfg, mc)
-  n = len(ip.lengths_of(root))
-  ids = np.arange(n)[ip.lengths_of(root) <= args.t_pad]
+  lengths = ip.lengths_of(root)
+  ids = np.arange(len(lengths))[lengths <= args.t_pad]
   if not len(ids):
     raise SystemExit(f"no episodes of <= {args.t_pad} steps in {root}")
   mesh = train_lib.make_mesh()
@@ -60,53 +91,81 @@ def bench_size(size, args, log=print) -> dict:
   repl, data_sh = NamedSharding(mesh, P()), NamedSharding(mesh, P("data"))
   host_batch, _ = next(ip.train_batches(root, ids, spec, 0, 1, 0, 1, 1))
   batch = train_lib.to_global(host_batch, data_sh)
+  t0 = time.perf_counter()
   state, tx, _, dkey = train_lib.init_state(cfg, model, lambda p: optim.make_optimizer(p, cfg),
                                             lm_params, batch, repl)
+  init_s = time.perf_counter() - t0
+  log(f"{size}: init {init_s:.1f} s", flush=True)
   n_train, n_frozen = optim.trainable_count(state.params, cfg)
-  fn = jax.jit(functools.partial(train_lib.train_step, model=model, tx=tx),
-               in_shardings=(repl, data_sh, repl), out_shardings=(repl, repl), donate_argnums=(0,))
+  step = functools.partial(train_lib.train_step, model=model, tx=tx)
+  fn = jax.jit(step, in_shardings=(repl, data_sh, repl), out_shardings=(repl, repl),
+               donate_argnums=(0,))
   t0 = time.perf_counter()
-  lowered = fn.lower(state, batch, dkey)
-  cost = lowered.cost_analysis()
-  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-  flops = float((cost or {}).get("flops", float("nan")))
-  compiled = lowered.compile()
+  traced = fn.trace(state, batch, dkey)
+  flops = dce_matmul_flops(traced.jaxpr.jaxpr)
+  compiled = traced.lower().compile()
   compile_s = time.perf_counter() - t0
-  for _ in range(args.warmup):
-    state, m = compiled(state, batch, dkey)
-  jax.block_until_ready(state)
-  t0 = time.perf_counter()
-  for _ in range(args.steps):
-    state, m = compiled(state, batch, dkey)
-  jax.block_until_ready(state)
-  step_s = (time.perf_counter() - t0) / args.steps
+  flops_xla = xla_flops(compiled)
+  log(f"{size}: compiled in {compile_s:.1f} s", flush=True)
+  box = {"state": state}
+
+  def one():
+    box["state"], box["m"] = compiled(box["state"], batch, dkey)
+    return box["state"]
+
+  step_s, n_timed = timed_loop(one, args.warmup, args.steps, 0.6 * budget_s)
   sps = args.batch / step_s
   dev = jax.devices()[0]
   peak = peak_flops(dev)
   mfu = flops / (step_s * peak * jax.device_count()) if peak else None
-  # input pipeline alone, through the training iterator (grain threads / workers)
-  n_pipe = max(4, args.steps // 2)
-  it = ip.train_batches(root, ids, spec, 1, 1 + n_pipe, args.workers, cfg.num_threads, cfg.prefetch)
-  next(it)  # first batch includes opening the dataset in the worker
+  mfu_xla = flops_xla / (step_s * peak * jax.device_count()) if peak else None
+  # The input pipeline alone, through the training iterator (grain worker processes, one read
+  # thread and one buffered batch each). The first 3 * workers + 1 batches (worker start-up and
+  # everything in flight) are skipped so that batches made ahead do not inflate the timed rate.
+  n_skip, n_pipe = 3 * args.workers + 1, max(4, 2 * args.workers)
+  it = ip.train_batches(root, ids, spec, 1, 1 + n_skip + n_pipe, args.workers, 1, 1)
   t0 = time.perf_counter()
-  for _ in range(n_pipe - 1):
-    next(it)
-  pipe_s = (time.perf_counter() - t0) / (n_pipe - 1)
+  make_s = [next(it)[1]["make_s"] for _ in range(n_skip)]
+  t1 = time.perf_counter()
+  t_first = t1 - t0
+  n_got = 0
+  while n_got < n_pipe and (n_got < 2 or time.perf_counter() - t1 < 0.4 * budget_s):
+    make_s.append(next(it)[1]["make_s"])
+    n_got += 1
+  pipe_s = (time.perf_counter() - t1) / n_got
+  del it
+  leaves = jax.tree_util.tree_leaves_with_path(state.params)
+  n_lm = sum(x.size for p, x in leaves if getattr(p[0], "key", None) == "lm")
+  n_all = sum(x.size for _, x in leaves)
+  tokens = args.batch * args.t_pad * (2 * cfg.obs_slots + 1)
   conf = {"model": "vima", "size": size, "batch": args.batch, "t_pad": args.t_pad,
           "dtype": mc.dtype, "devices": jax.device_count(), "tiny": args.tiny,
           "trainable_params": n_train, "frozen_params": n_frozen, "lm": cfg.lm.name,
-          "workers": args.workers, "flops_per_step": flops, "loss": float(m["loss"])}
-  name = "train_bc"
-  append(name, "compile_s", compile_s, "s", backend=dev.platform, config=conf)
-  append(name, "step_s", step_s, "s", backend=dev.platform, config=conf)
-  append(name, "samples_per_s", sps, "trajectories/s", backend=dev.platform, config=conf)
+          "lm_weights": ("tiny-random" if cfg.lm.tiny else
+                         "random-init" if cfg.lm.random_init else "pretrained"),
+          "workers": args.workers, "matmul_flops_per_step": flops, "xla_flops_per_step": flops_xla,
+          "six_n_tokens": 6 * (n_all - n_lm) * tokens, "timed_steps": n_timed,
+          "init_s": round(init_s, 2), "dataset": root, "pipeline_batches": n_got,
+          "pipeline_startup_s": round(t_first, 2),
+          "batch_make_s_mean": round(float(np.mean(make_s)), 4),
+          "loss": float(box["m"]["loss"])}
+  row = lambda bench, metric, value, unit, backend=dev.platform: append(
+      bench, metric, value, unit, backend=backend, num_envs=args.batch, config=conf,
+      path=args.results)
+  row("train_bc", "compile_s", compile_s, "s")
+  row("train_bc", "step_s", step_s, "s")
+  row("train_bc", "samples_per_s", sps, "trajectories/s")
   if mfu is not None:
-    append(name, "mfu", mfu, "fraction", backend=dev.platform, config=conf)
-  append("input_pipeline", "samples_per_s", args.batch / pipe_s, "trajectories/s",
-         backend="host", config=conf)
-  append("input_pipeline", "headroom", step_s / pipe_s, "x train step", backend="host", config=conf)
+    row("train_bc", "mfu", mfu, "fraction")
+    row("train_bc", "mfu_xla", mfu_xla, "fraction")
+  row("input_pipeline", "samples_per_s", args.batch / pipe_s, "trajectories/s", "host")
+  row("input_pipeline", "headroom", step_s / pipe_s, "x train step", "host")
+  # what the workers could deliver with a core each: workers / per-batch cost
+  row("input_pipeline", "headroom_from_batch_cost", step_s * args.workers / np.mean(make_s),
+      "x train step", "host")
   return {"size": size, "compile_s": compile_s, "step_s": step_s, "samples_per_s": sps,
-          "mfu": mfu, "flops": flops, "pipeline_s": pipe_s, "headroom": step_s / pipe_s}
+          "mfu": mfu, "flops": flops, "flops_xla": flops_xla, "pipeline_s": pipe_s,
+          "headroom": step_s / pipe_s, "make_s": float(np.mean(make_s))}
 
 
 def main(argv=None) -> int:
@@ -114,19 +173,43 @@ def main(argv=None) -> int:
   p.add_argument("--sizes", default="2M,20M,200M", help="comma-separated VIMA sizes")
   p.add_argument("--batch", type=int, default=128)
   p.add_argument("--t-pad", type=int, default=8, help="steps per padded episode")
-  p.add_argument("--steps", type=int, default=20, help="timed steps")
+  p.add_argument("--steps", type=int, default=20, help="timed steps at most")
   p.add_argument("--warmup", type=int, default=3)
-  p.add_argument("--workers", type=int, default=4, help="grain worker processes for the pipeline")
-  p.add_argument("--dataset", default="", help="default: data/vima-small (generated if missing)")
+  p.add_argument("--workers", type=int, default=min(8, max(1, (os.cpu_count() or 2) // 2)),
+                 help="grain worker processes for the pipeline")
+  p.add_argument("--dataset", default="", help=f"default: a synthetic dataset in {SYNTHETIC_DIR}")
+  p.add_argument("--lm-path", default="", help="folder with tokenizer.json (+ weights); "
+                 "default: the minilm package, else cache/minilm")
+  p.add_argument("--pretrained-lm", action="store_true", help="load the MiniLM weights")
   p.add_argument("--tiny", action="store_true", help="CPU check: stand-in encoders (see tests)")
+  p.add_argument("--results", default=RESULTS, help="CSV the rows are appended to")
+  p.add_argument("--max-seconds", type=float, default=150.0,
+                 help="budget for all sizes, compile included")
   a = p.parse_args(argv)
   if a.tiny and a.batch == 128:
     a.batch = 8
-  for size in a.sizes.split(","):
-    r = bench_size(size.strip(), a)
+  cpu_safe_dispatch()
+  from absl import flags as absl_flags
+  if not absl_flags.FLAGS.is_parsed():  # grain's worker processes read absl flags
+    absl_flags.FLAGS.mark_as_parsed()
+  t_start = time.perf_counter()
+  from benchmarks.results import device_name
+  print(f"benchmarks.train on {device_name()} x {jax.device_count()}, peak bf16 "
+        f"{peak_flops() or 'unknown'} FLOP/s", flush=True)
+  root = a.dataset or synthetic_dataset()
+  todo = [s.strip() for s in a.sizes.split(",")]
+  for i, size in enumerate(todo):
+    left = a.max_seconds - (time.perf_counter() - t_start)
+    if left <= 0:
+      print(f"{size}: skipped, --max-seconds {a.max_seconds:g} spent", flush=True)
+      continue
+    r = bench_size(size, a, root, budget_s=0.3 * left / (len(todo) - i))
     mfu = "n/a" if r["mfu"] is None else f"{100 * r['mfu']:.1f}%"
-    print(f"{size}: {r['samples_per_s']:.1f} traj/s, step {r['step_s'] * 1e3:.1f} ms, MFU {mfu}, "
-          f"pipeline {r['pipeline_s'] * 1e3:.1f} ms/batch (headroom {r['headroom']:.2f}x)")
+    print(f"{size}: {r['samples_per_s']:.1f} traj/s, step {r['step_s'] * 1e3:.1f} ms, MFU {mfu} "
+          f"({r['flops'] / 1e12:.3f} matmul TFLOP/step, XLA {r['flops_xla'] / 1e12:.3f}), compile "
+          f"{r['compile_s']:.1f} s; pipeline {r['pipeline_s'] * 1e3:.1f} ms/batch (headroom "
+          f"{r['headroom']:.2f}x, {r['make_s'] * 1e3:.0f} ms per batch per worker); elapsed "
+          f"{time.perf_counter() - t_start:.0f} s", flush=True)
   return 0
 
 

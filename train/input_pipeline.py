@@ -61,6 +61,7 @@ class PipelineSpec:
   seed: int = 0
   lm_name: str = "minilm"
   lm_path: str = ""
+  allow_incomplete: bool = False  # read the committed shards of an interrupted generation
 
 
 def make_spec(config, model_cfg) -> PipelineSpec:
@@ -79,7 +80,8 @@ def make_spec(config, model_cfg) -> PipelineSpec:
   return PipelineSpec(config.batch_size, tuple(sorted(config.t_buckets)), config.obs_slots,
                       config.prompt_slots, config.max_prompt_items, model_cfg.max_prompt_len, tpi,
                       objects, frames, probs, config.aug.min_box, config.aug.max_box,
-                      max(1, config.bucket_window), config.seed, config.lm.name, config.lm.path)
+                      max(1, config.bucket_window), config.seed, config.lm.name, config.lm.path,
+                      bool(config.get("allow_incomplete_dataset", False)))
 
 
 def t_bucket(n: int, buckets) -> int:
@@ -253,7 +255,8 @@ class BatchMaker:
   def __call__(self, step: int):
     t0 = time.perf_counter()
     if self._ds is None:
-      self._ds, self._tok = open_dataset(self.root), tokenizer_for(self.spec.lm_name, self.spec.lm_path)
+      self._ds = open_dataset(self.root, allow_incomplete=self.spec.allow_incomplete)
+      self._tok = tokenizer_for(self.spec.lm_name, self.spec.lm_path)
     sp = self.spec
     fields = list(BASE_FIELDS) + (list(OBJECT_FIELDS) if sp.objects else []) + (
         list(FRAME_FIELDS) if sp.frames else [])
@@ -277,15 +280,17 @@ class BatchMaker:
     return batch, info
 
 
-def lengths_of(root) -> np.ndarray:
-  return np.asarray(open_dataset(root).column("num_steps"), np.int64)
+def lengths_of(root, allow_incomplete: bool = False) -> np.ndarray:
+  """Steps of every episode [n] (of the committed shards, with allow_incomplete)."""
+  ds = open_dataset(root, allow_incomplete=allow_incomplete)
+  return np.asarray(ds.column("num_steps"), np.int64)
 
 
 def train_batches(root, train_ids, spec: PipelineSpec, start: int, stop: int, num_workers: int = 0,
                   num_threads: int = 4, prefetch: int = 4, process_index: int = 0,
                   process_count: int = 1):
   """Iterator of (Batch, info) for steps start..stop-1 (augmented)."""
-  lengths = lengths_of(root)[train_ids]
+  lengths = lengths_of(root, spec.allow_incomplete)[train_ids]
   plan = BatchPlan(train_ids, lengths, spec.batch_size, spec.bucket_window, spec.seed)
   maker = BatchMaker(root, plan, spec, True, process_index, process_count)
   return _iterate(grain.MapDataset.range(start, stop).map(maker), num_workers, num_threads,
@@ -306,7 +311,8 @@ def eval_plan(ids, lengths, batch_size: int, max_batches: int = 0) -> list:
 def eval_batches(root, val_ids, spec: PipelineSpec, max_batches: int = 0, num_threads: int = 4,
                  process_index: int = 0, process_count: int = 1):
   """Iterator of (Batch, info) over the held-out split (no augmentation, fixed order)."""
-  plan = eval_plan(val_ids, lengths_of(root)[val_ids], spec.batch_size, max_batches)
+  plan = eval_plan(val_ids, lengths_of(root, spec.allow_incomplete)[val_ids], spec.batch_size,
+                   max_batches)
   maker = BatchMaker(root, plan, spec, False, process_index, process_count)
   return _iterate(grain.MapDataset.range(0, len(plan)).map(maker), 0, num_threads, num_threads)
 

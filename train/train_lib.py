@@ -84,6 +84,12 @@ def resolve_dataset(config, log=print) -> str:
   path = config.dataset or base.DEFAULT_DATASET
   manifest = Path(path) / store.MANIFEST
   complete = manifest.exists() and store.read_manifest(path)["complete"]
+  if not complete and manifest.exists() and config.get("allow_incomplete_dataset", False):
+    n = sum(s["num_episodes"] for s in store.read_manifest(path)["shards"])
+    if not n:
+      raise FileNotFoundError(f"dataset {path} has no committed shard yet")
+    log(f"train: NOTE {path} is incomplete; training on its {n} committed episodes")
+    complete = True
   if not complete:
     if config.dataset:
       raise FileNotFoundError(f"dataset {path} not found or incomplete (write it with python -m vimajax.gen)")
@@ -107,8 +113,12 @@ def build_model(config):
       raise ValueError("lm.tiny uses the minilm tokenizer; set lm.name='minilm'")
     lm, lm_params = BertEncoder(BertConfig(hidden_size=32, num_hidden_layers=2,
                                            num_attention_heads=2, intermediate_size=64)), None
+  elif config.lm.get("random_init", False):  # same architecture, random weights (init draws them)
+    lm, lm_params = language.language_model_module(config.lm.name, config.lm.path or None,
+                                                   mc.compute_dtype), None
   else:
-    lm, lm_params, _ = language.load_language_model(config.lm.name, config.lm.path or None)
+    lm, lm_params, _ = language.load_language_model(config.lm.name, config.lm.path or None,
+                                                    mc.compute_dtype)
   return mc, models.make_model(mc, lm), lm_params
 
 
@@ -146,6 +156,7 @@ def init_state(config, model, tx_fn, lm_params, example, repl):
 def train_and_evaluate(config, workdir: str | Path, log=print) -> dict:
   """Trains config.num_train_steps steps in `workdir` (resuming from its latest checkpoint);
   returns a summary dict (also written to <workdir>/summary.json)."""
+  t_run = time.perf_counter()
   init_distributed(config)
   if os.environ.get("JAX_PLATFORMS", "") == "cpu":
     # jaxlib 0.10 CPU sometimes never finishes an execution (every XLA worker idle in
@@ -160,10 +171,10 @@ def train_and_evaluate(config, workdir: str | Path, log=print) -> dict:
   n_dev, n_proc = jax.device_count(), jax.process_count()
   if config.batch_size % n_dev:
     raise ValueError(f"batch_size {config.batch_size} not divisible by {n_dev} devices")
-  n_eps = len(input_pipeline.lengths_of(root))
+  n_eps = len(input_pipeline.lengths_of(root, spec.allow_incomplete))
   if config.val_dataset:
     train_ids, val_ids, val_root = np.arange(n_eps), None, config.val_dataset
-    val_ids = np.arange(len(input_pipeline.lengths_of(val_root)))
+    val_ids = np.arange(len(input_pipeline.lengths_of(val_root, spec.allow_incomplete)))
   else:
     train_ids, val_ids = input_pipeline.split_indices(n_eps, config.val_fraction)
     val_root = root
@@ -247,7 +258,10 @@ def train_and_evaluate(config, workdir: str | Path, log=print) -> dict:
                         sps=f"{timing['samples_per_s']:.1f}")
       pending, t_wait, t_make, t_last, n_last = [], 0.0, 0.0, time.perf_counter(), 0
     bar.update(1)
-    final = step == config.num_train_steps or step == halt
+    out_of_time = 0 < config.get("max_train_seconds", 0.0) < time.perf_counter() - t_run
+    if n_proc > 1:  # every process stops at the same step
+      out_of_time = bool(multihost_utils.process_allgather(np.asarray(out_of_time)).any())
+    final = step == config.num_train_steps or step == halt or out_of_time
     if step % config.eval_every == 0 or final:
       last_eval = evaluate(step)
       if last_eval is not None and ckpt.maybe_save_best(step, state, last_eval["acc/mean"]):
@@ -257,11 +271,14 @@ def train_and_evaluate(config, workdir: str | Path, log=print) -> dict:
     if step == halt:
       log(f"train: halting after step {step} (config.halt_after_steps)")
       break
+    if out_of_time:
+      log(f"train: stopping after step {step}: max_train_seconds={config.max_train_seconds:g} spent")
+      break
   bar.close()
   ckpt.close()
   png = writer.plot()
   writer.close()
-  summary = {"step": int(step), "final_eval": last_eval, "best_val_acc": ckpt.best_value,
+  summary = {"step": int(step), "wall_s": time.perf_counter() - t_run, "final_eval": last_eval, "best_val_acc": ckpt.best_value,
              "timing": timing, "workdir": str(workdir), "dataset": root,
              "trainable_params": n_train, "frozen_params": n_frozen, "curves": str(png),
              "device": jax.devices()[0].device_kind, "devices": n_dev}

@@ -37,11 +37,14 @@ def make_config(model: str = "vima", size: str = "2M", quick: bool = False) -> m
   c.lm.name = "minilm"  # models.language registry: "minilm" (shipped) or "t5" (needs lm.path)
   c.lm.path = ""  # local Hugging-Face folder; "" = the registry default (minilm's package)
   c.lm.tiny = False  # True: random 2-layer 32-wide BERT stand-in (CPU tests only), minilm tokenizer
+  c.lm.random_init = False  # True: the LM's architecture (config.json) randomly initialised, no
+  # weight file needed (throughput runs; NOT the pretrained encoder of §4.2); tokenizer still read
   c.lm.n_trainable = 2  # last N layers fine-tuned, the rest frozen (§4.2)
   c.lm.layer_decay = 0.65  # MAE-style layer-wise lr decay factor ([U], §15 #8)
   c.lm.train_final_norm = False  # T5 final RMS norm trainable? ([U])
   # ---- data (spec §9.1)
   c.dataset = ""  # dataset directory; "" = DEFAULT_DATASET, generated first if missing
+  c.allow_incomplete_dataset = False  # train on the committed shards of an interrupted generation
   c.val_dataset = ""  # held-out dataset directory; "" = hold out val_fraction of `dataset`
   c.val_fraction = 0.05  # fraction of episodes held out (every 1/f-th by a seeded permutation)
   c.gen = ml_collections.ConfigDict()  # how the default dataset is generated when missing
@@ -73,6 +76,8 @@ def make_config(model: str = "vima", size: str = "2M", quick: bool = False) -> m
   c.eps = 1e-8
   c.grad_clip = 1.0  # global-norm clip over trainable gradients
   c.num_train_steps = 24000  # total optimiser steps
+  c.max_train_seconds = 0.0  # >0: wall-time budget from the start of the run; then a final
+  # evaluation and checkpoint (a rerun resumes from there)
   c.seed = 0  # init, dropout, data order and augmentation all derive from (seed, step)
   # ---- evaluation, checkpoints, logs
   c.eval_every = 1000  # validation action-accuracy every N steps (and at the end)

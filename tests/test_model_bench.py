@@ -1,0 +1,94 @@
+"""Tests of the benchmark machinery of benchmarks/model.py and benchmarks/train.py: the matmul-FLOP
+count (against hand counts), the peak table, the timed loop's budget, and one tiny end-to-end run
+of each benchmark on the CPU writing rows to a temporary CSV (never to benchmarks/results.csv)."""
+import csv
+import json
+import time
+import types
+
+import jax
+import jax.numpy as jnp
+import pytest
+from flax import linen as nn
+
+from benchmarks import model as bm
+
+pytestmark = pytest.mark.timeout(900)
+
+
+def test_dense_and_grad_flops_match_hand_counts():
+  w1, w2, x = jnp.ones((64, 128)), jnp.ones((128, 32)), jnp.ones((10, 64))
+  f = lambda w1, w2, x: jnp.sum(jnp.tanh(x @ w1) @ w2)
+  fwd = 2 * 10 * (64 * 128 + 128 * 32)
+  assert bm.matmul_flops(f, w1, w2, x) == fwd
+  # weight grads of both layers + the input grad of the second: 3 * fwd minus dL/dx of layer 1
+  assert bm.matmul_flops(jax.grad(f, argnums=(0, 1)), w1, w2, x) == 3 * fwd - 2 * 10 * 64 * 128
+  assert bm.matmul_flops(jax.grad(f, argnums=(0, 1, 2)), w1, w2, x) == 3 * fwd
+
+
+def test_batched_einsum_conv_nested_jit_and_scan():
+  a, b = jnp.ones((5, 7, 16, 4)), jnp.ones((5, 9, 16, 4))
+  assert bm.matmul_flops(lambda a, b: jnp.einsum("bqhd,bkhd->bhqk", a, b), a, b) == 2 * 5 * 16 * 7 * 9 * 4
+  conv = nn.Conv(8, (4, 4), strides=4, padding="VALID", use_bias=False)
+  im = jnp.ones((3, 32, 32, 3))
+  p = conv.init(jax.random.key(0), im)
+  assert bm.matmul_flops(lambda p, x: conv.apply(p, x), p, im) == 2 * 3 * 8 * 8 * 8 * 4 * 4 * 3
+  w = jnp.ones((16, 16))
+  inner = jax.jit(lambda x: x @ w)
+  assert bm.matmul_flops(lambda x: inner(inner(x)), jnp.ones((2, 16))) == 2 * 2 * 2 * 16 * 16
+  body = lambda c, _: (c @ w, None)
+  scanned = lambda c: jax.lax.scan(body, c, None, length=6)[0]
+  assert bm.matmul_flops(scanned, jnp.ones((3, 16))) == 6 * 2 * 3 * 16 * 16
+
+
+def test_dce_drops_unused_matmuls():
+  from benchmarks.train import dce_matmul_flops
+  x = jnp.ones((8, 8))
+  jaxpr = jax.make_jaxpr(lambda x: (x @ x, 0 * jnp.sum(x)))(x).jaxpr
+  assert dce_matmul_flops(jaxpr) == 2 * 8 ** 3
+  dead = jax.make_jaxpr(lambda x: (jnp.zeros_like(x @ x), jnp.sum(x)))(x).jaxpr
+  assert bm.jaxpr_matmul_flops(dead) == 2 * 8 ** 3 and dce_matmul_flops(dead) == 0
+
+
+@pytest.mark.parametrize("kind,peak", [("NVIDIA H100 80GB HBM3", 989e12), ("NVIDIA H200", 989e12),
+                                       ("NVIDIA H100 PCIe", 756e12), ("NVIDIA A100-SXM4-80GB", 312e12),
+                                       ("cpu", None), ("TPU v5 lite", None)])
+def test_peak_by_device_kind(kind, peak):
+  assert bm.peak_flops(types.SimpleNamespace(device_kind=kind)) == peak
+
+
+def test_timed_loop_stops_at_budget_and_iters():
+  calls = []
+
+  def slow():
+    calls.append(1)
+    time.sleep(0.05)
+    return jnp.zeros(())
+
+  per, n = bm.timed_loop(slow, warmup=1, iters=100, budget_s=0.2)
+  assert 2 <= n < 10 and len(calls) == n + 1 and 0.04 < per < 0.2
+  calls.clear()
+  _, n = bm.timed_loop(slow, warmup=0, iters=3, budget_s=100.0)
+  assert n == 3 and len(calls) == 3
+
+
+def read_rows(path):
+  with open(path) as f:
+    return list(csv.DictReader(f))
+
+
+def test_model_benchmark_end_to_end_tiny(tmp_path):
+  out = tmp_path / "rows.csv"
+  bm.main(["--sizes", "2M", "--batch", "2", "--steps", "2", "--objects", "2", "--prompt-words",
+           "6", "--prompt-images", "1", "--prompt-objects", "2", "--prompt-len", "0", "--lm",
+           "tiny", "--quick", "--iters", "2", "--warmup", "1", "--results", str(out)])
+  rows = read_rows(out)
+  assert {r["metric"] for r in rows} == {"samples_per_s", "step_time", "compile_time"}  # no CPU peak
+  conf = json.loads(rows[0]["config"])
+  assert conf["size"] == "2M" and conf["matmul_flops_per_step"] > 0 and conf["lm"] == "tiny-random"
+  assert float(next(r for r in rows if r["metric"] == "samples_per_s")["value"]) > 0
+
+
+def test_model_benchmark_rejects_unknown_size():
+  with pytest.raises(SystemExit):
+    bm.main(["--sizes", "3M"])
