@@ -1,18 +1,10 @@
-"""Object tokens (spec §3.2-3.5): crop extraction from RGB + segmentation, and the object encoder.
+"""Object tokens (spec §3.2-3.5): the object encoder, fed by the crops of `vimajax.data.objects`.
 
-Crop extraction (§3.2-3.3), the same formula in numpy (`extract_objects`, host side, for the data
-pipeline) and JAX (`extract_objects_jax`, jittable, vmappable):
-* an object is visible in a view when >= 2 pixels carry its id; its box is inclusive
-  (x_min..x_max, y_min..y_max), bbox = [floor((x_min+x_max)/2), floor((y_min+y_max)/2),
-  y_max-y_min, x_max-x_min] (int32 pixels);
-* the crop is zero-padded to a square (floor(d/2) before, the rest after) and area-resized to
-  32x32: every output pixel is the mean of the source over its footprint with exact fractional
-  overlaps, computed in integers and rounded half up. This equals OpenCV INTER_AREA exactly for
-  integer down-scaling factors (and integer up-scaling, which is pixel replication); for other
-  factors it is the exact box filter (OpenCV's fixed-point weights may differ by one grey level);
-* visible objects keep their id-list order, then padding slots (zero crop, zero box, mask False).
-  This is the observation rule; the prompt rule (skip invisible, pad to the slot count) gives the
-  same arrays for a fixed slot count.
+Crop extraction (§3.2-3.3: visibility, boxes, square padding, INTER_AREA resize to 32x32, visible
+objects first) lives in one place, `vimajax.data.objects` (`object_view` in numpy for the data
+writer and the host-side policy, `object_view_jax` jittable for device rollouts). Its views are HWC
+uint8 with int16 boxes; `encoder_inputs` converts them to this module's layout (CHW uint8 crops,
+int32 boxes, bool mask).
 
 `ObjectEncoder` (§3.5): one CLIP-style crop ViT shared by both views, a bbox MLP and a fusion Linear
 per view (no view embedding); output front tokens then top tokens.
@@ -35,80 +27,15 @@ VIEWS = ("front", "top")
 torch_linear = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
 
 
-# ----------------------------------------------------------------------------- crop extraction
-def _axis_weights(xp, lo, hi, pad_before, side, n):
-  """Integer overlap weights [CROP, n]: output row i vs source row, in units of 1/CROP pixel."""
-  coord = xp.arange(n)
-  r = coord - lo + pad_before  # index inside the square-padded crop
-  i = xp.arange(CROP)[:, None]
-  ov = xp.minimum((i + 1) * side, CROP * (r + 1)) - xp.maximum(i * side, CROP * r)
-  ov = xp.maximum(ov, 0)
-  return xp.where((coord >= lo) & (coord <= hi), ov, 0).astype(xp.int32)
-
-
-def _crop_and_box(xp, rgb, segm, obj_id):
-  """One object in one view -> (visible bool, bbox int32 [4], crop uint8 [3, 32, 32])."""
-  _, h, w = rgb.shape
-  m = segm == obj_id
-  visible = m.sum() >= 2
-  ys, xs = xp.arange(h)[:, None], xp.arange(w)[None, :]
-  x_min = xp.where(m, xs, w).min()
-  x_max = xp.where(m, xs, -1).max()
-  y_min = xp.where(m, ys, h).min()
-  y_max = xp.where(m, ys, -1).max()
-  ch, cw = y_max - y_min + 1, x_max - x_min + 1
-  side = xp.maximum(xp.maximum(ch, cw), 1)
-  wy = _axis_weights(xp, y_min, y_max, (side - ch) // 2, side, h)
-  wx = _axis_weights(xp, x_min, x_max, (side - cw) // 2, side, w)
-  num = xp.einsum("iy,cyx,jx->cij", wy, rgb.astype(xp.int32), wx)
-  crop = ((2 * num + side * side) // (2 * side * side)).astype(xp.uint8)
-  bbox = xp.stack([(x_min + x_max) // 2, (y_min + y_max) // 2, y_max - y_min, x_max - x_min])
-  crop = xp.where(visible, crop, 0).astype(xp.uint8)
-  bbox = xp.where(visible, bbox, 0).astype(xp.int32)
-  return visible, bbox, crop
-
-
-def area_resize(img: np.ndarray, out: int = CROP) -> np.ndarray:
-  """Area resize of a square uint8 HWC image to out x out (the same integer box filter)."""
-  if out != CROP or img.shape[0] != img.shape[1]:
-    raise ValueError(f"area_resize takes square images and out={CROP}, got {img.shape}, {out}")
-  s = img.shape[0]
-  wts = _axis_weights(np, 0, s - 1, 0, s, s)
-  num = np.einsum("iy,yxc,jx->ijc", wts, img.astype(np.int64), wts)
-  return ((2 * num + s * s) // (2 * s * s)).astype(np.uint8)
-
-
-def extract_objects(rgb: np.ndarray, segm: np.ndarray, obj_ids, n_slots: int):
-  """Host version. rgb uint8 [3, H, W], segm [H, W], obj_ids: list of ids (order kept).
-
-  Returns crops uint8 [n_slots, 3, 32, 32], bbox int32 [n_slots, 4], mask bool [n_slots]: visible
-  objects first in id order, then padding. Raises if more than n_slots objects are visible.
-  """
-  rgb, segm = np.asarray(rgb), np.asarray(segm)
-  if rgb.ndim != 3 or rgb.shape[0] != 3 or segm.shape != rgb.shape[1:]:
-    raise ValueError(f"need rgb [3, H, W] and segm [H, W], got {rgb.shape} and {segm.shape}")
-  crops = np.zeros((n_slots, 3, CROP, CROP), np.uint8)
-  bbox = np.zeros((n_slots, 4), np.int32)
-  mask = np.zeros((n_slots,), bool)
-  k = 0
-  for oid in obj_ids:
-    vis, b, c = _crop_and_box(np, rgb, segm, oid)
-    if not vis:
-      continue
-    if k >= n_slots:
-      raise ValueError(f"more than n_slots={n_slots} visible objects among ids {list(obj_ids)}")
-    crops[k], bbox[k], mask[k] = c, b, True
-    k += 1
-  return crops, bbox, mask
-
-
-def extract_objects_jax(rgb: jax.Array, segm: jax.Array, obj_ids: jax.Array):
-  """Jittable version for one view. obj_ids int32 [n] (use an id absent from segm, e.g. -1, for an
-  empty slot). Returns crops uint8 [n, 3, 32, 32], bbox int32 [n, 4], mask bool [n] with visible
-  objects first (stable), then padding."""
-  vis, bbox, crops = jax.vmap(lambda i: _crop_and_box(jnp, rgb, segm, i))(obj_ids)
-  order = jnp.argsort(~vis, stable=True)
-  return crops[order], bbox[order], vis[order]
+def encoder_inputs(view: dict, xp=np):
+  """A `vimajax.data.objects.object_view(s)(_jax)` dict -> (crops uint8 [..., N, 3, 32, 32],
+  bbox int32 [..., N, 4], obj_mask bool [..., N]) as `ObjectEncoder` takes them (stack the two
+  views, front then top, on axis -3 / -2 / -1). `xp`: numpy, or jax.numpy for traced views."""
+  crop = view["crop"]
+  if crop.shape[-3:] != (CROP, CROP, 3):
+    raise ValueError(f"crops must be HWC [..., {CROP}, {CROP}, 3], got {crop.shape}")
+  return (xp.moveaxis(crop, -1, -3).astype(xp.uint8), view["bbox"].astype(xp.int32),
+          view["mask"].astype(bool))
 
 
 # ----------------------------------------------------------------------------- modules

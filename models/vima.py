@@ -16,7 +16,7 @@ in the order (front, top); N / N_p object slots per view; P prompt images; L_ite
 
   Images (objects for VIMA-style models, frames for the image baselines; unused fields may be
   zero-size or None):
-    crops    uint8 [..., V, N, 3, 32, 32]  object crops (models.obj_encoder.extract_objects)
+    crops    uint8 [..., V, N, 3, 32, 32]  object crops (vimajax.data.objects, CHW)
     bbox     int32 [..., V, N, 4]          [x_c, y_c, h, w] pixels; 0 on padding slots
     obj_mask bool  [..., V, N]             True on real objects (visible first, then padding)
     rgb      uint8 [..., V, 3, H, W]       full frames (Gato/Flamingo/GPT baselines), or None

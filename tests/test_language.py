@@ -283,3 +283,40 @@ def test_layerwise_lr_decay_in_optimizer(minilm, batch):
     assert step["layer_5"] == pytest.approx(0.65 * lr, rel=1e-3)
     assert step["layer_4"] == pytest.approx(0.65 ** 2 * lr, rel=1e-3)
     assert all(step[k] == 0.0 for k in ("embeddings", "layer_0", "layer_3"))
+
+
+def test_export_float16_copy_loads_close_to_the_package(minilm, batch, tmp_path):
+    """export_minilm writes a half-size copy for hosts without the package; it loads through the
+    same loader and encodes within float16 rounding of the float32 weights."""
+    sizes = lang.export_minilm(tmp_path / "m", "float16")
+    assert set(sizes) == {"config.json", "tokenizer.json", "model.safetensors"}
+    assert sizes["model.safetensors"] < 0.55 * (lang.minilm_path() / "model.safetensors").stat().st_size
+    module, params, tok, _, _ = minilm
+    module16, params16, tok16 = lang.load_language_model("minilm", tmp_path / "m")
+    assert jax.tree.map(jnp.shape, params16) == jax.tree.map(jnp.shape, params)
+    assert params16["layer_0"]["output_dense"]["kernel"].dtype == jnp.float32
+    ids, mask = batch
+    out = module.apply({"params": params}, ids, mask)
+    out16 = module16.apply({"params": params16}, ids, mask)
+    assert 0 < float(jnp.abs(out - out16).max()) < 2e-2
+    assert tok16.tokenize_prompt("Put the {dragged_obj} into the {base_obj}.") == \
+            tok.tokenize_prompt("Put the {dragged_obj} into the {base_obj}.")
+    lang.export_minilm(tmp_path / "m", "none")
+    assert not (tmp_path / "m" / "model.safetensors").exists()
+    with pytest.raises(FileNotFoundError, match="model.safetensors"):
+        lang.load_language_model("minilm", tmp_path / "m")
+    with pytest.raises(ValueError, match="float16"):
+        lang.export_minilm(tmp_path / "x", "int4")
+
+
+def test_random_init_module_has_the_checkpoint_tree(minilm, batch, tmp_path):
+    """language_model_module: the architecture from config.json alone (random weights)."""
+    lang.export_minilm(tmp_path / "m", "none")
+    module, params, _, _, _ = minilm
+    rand = lang.language_model_module("minilm", tmp_path / "m", jnp.bfloat16)
+    ids, mask = batch
+    p = rand.init(jax.random.key(0), ids, mask)["params"]
+    assert jax.tree.map(jnp.shape, p) == jax.tree.map(jnp.shape, params)
+    assert rand.apply({"params": p}, ids, mask).dtype == jnp.bfloat16
+    with pytest.raises(ValueError, match="unknown language model"):
+        lang.language_model_module("gpt2")

@@ -12,7 +12,7 @@ from flax import linen as nn
 
 from models import action as act
 from models import baselines, controller, sizes
-from models.obj_encoder import area_resize, extract_objects, extract_objects_jax
+from models.obj_encoder import encoder_inputs
 from models.vima import (IMAGE, WORD, Batch, Images, Prompt, VIMAPolicy, assemble_prompt,
                          check_prompt_fits, loss_fn, make_prompt_layout)
 
@@ -175,41 +175,36 @@ def test_loss_weights_and_mask():
 # ----------------------------------------------------------------------------- crops
 def _scene():
   rng = np.random.default_rng(3)
-  rgb = rng.integers(0, 256, (3, 128, 256)).astype(np.uint8)
+  rgb = rng.integers(0, 256, (128, 256, 3)).astype(np.uint8)  # HWC, as vimajax.data.objects takes
   segm = np.zeros((128, 256), np.uint8)
   segm[10:74, 20:84] = 5  # 64 x 64: integer down-scaling by 2
-  segm[80:96, 100:116] = 6  # 16 x 16: integer up-scaling (replication)
-  segm[30:40, 150:170] = 7  # 10 x 20: square padding, non-integer factor
+  segm[80:96, 100:116] = 6  # 16 x 16: up-scaling
+  segm[30:40, 150:170] = 7  # 10 x 20: square padding
   segm[100, 200] = 8  # a single pixel: not visible
   return rgb, segm
 
 
-def test_crop_geometry_and_area_resize():
+def test_encoder_inputs_from_data_object_views():
+  """The crops come from vimajax.data.objects (one implementation); encoder_inputs only changes
+  the layout: HWC -> CHW, int16 -> int32 boxes, masks kept, host and jax alike."""
+  from vimajax.data import objects
   rgb, segm = _scene()
-  crops, bbox, mask = extract_objects(rgb, segm, [8, 5, 6, 7, 9], n_slots=5)
+  ids = np.array([8, 5, 6, 7, 9])
+  view = objects.object_view(rgb, segm, ids, num_slots=5)
+  crops, bbox, mask = encoder_inputs(view)
+  assert crops.shape == (5, 3, 32, 32) and crops.dtype == np.uint8 and bbox.dtype == np.int32
   np.testing.assert_array_equal(mask, [True, True, True, False, False])  # visible first
   np.testing.assert_array_equal(bbox[0], [(20 + 83) // 2, (10 + 73) // 2, 63, 63])
-  np.testing.assert_array_equal(bbox[2], [(150 + 169) // 2, (30 + 39) // 2, 9, 19])
-  assert not crops[3:].any() and not bbox[3:].any()
-  src = rgb[:, 10:74, 20:84].astype(np.float64)
-  ref = np.floor(src.reshape(3, 32, 2, 32, 2).mean((2, 4)) + 0.5)  # INTER_AREA, factor 2
-  np.testing.assert_array_equal(crops[0], ref)
-  np.testing.assert_array_equal(crops[1], np.repeat(np.repeat(rgb[:, 80:96, 100:116], 2, 1), 2, 2))
-  # 10 x 20 -> padded 20 x 20 (5 zero rows before, 5 after) -> 32 x 32: rows 0..7 are pure padding.
-  assert not crops[2][:, :8].any() and not crops[2][:, -8:].any() and crops[2][:, 9:23].all()
-  const = np.full((20, 20, 3), 77, np.uint8)
-  np.testing.assert_array_equal(area_resize(const), 77)  # non-integer factor keeps constants
-  with pytest.raises(ValueError, match="n_slots"):
-    extract_objects(rgb, segm, [5, 6, 7], n_slots=2)
-
-
-def test_crop_jax_matches_host():
-  rgb, segm = _scene()
-  host = extract_objects(rgb, segm, [8, 5, 6, 7, 9], n_slots=5)
-  dev = jax.jit(extract_objects_jax)(jnp.asarray(rgb), jnp.asarray(segm),
-                                     jnp.asarray([8, 5, 6, 7, 9]))
-  for h, d in zip(host, dev):
+  np.testing.assert_array_equal(crops.transpose(0, 2, 3, 1), view["crop"])
+  src = rgb[10:74, 20:84].astype(np.float64)  # factor 2: each pixel is a rounded 2 x 2 mean
+  ref = src.reshape(32, 2, 32, 2, 3).mean((1, 3))
+  assert np.abs(crops[0].transpose(1, 2, 0) - ref).max() <= 0.5
+  dev = jax.jit(lambda r, s: encoder_inputs(objects.object_view_jax(r, s, ids, 5), jnp))(
+      jnp.asarray(rgb), jnp.asarray(segm))
+  for h, d in zip((crops, bbox, mask), dev):
     np.testing.assert_array_equal(h, np.asarray(d))
+  with pytest.raises(ValueError, match="HWC"):
+    encoder_inputs({"crop": crops, "bbox": bbox, "mask": mask})
 
 
 # ----------------------------------------------------------------------------- prompt assembly
