@@ -170,12 +170,13 @@ def generate(out: str | Path = DEFAULT_OUT, *, tasks: str = "all", episodes_per_
              source: str = "auto", store_rgb: bool = True, shard_size: int = 32,
              progress: bool = True, log=print, executor: str = "auto",
              source_obj: schema.EpisodeSource | None = None,
-             max_seconds: float | None = None) -> dict:
+             max_seconds: float | None = None, writers: int | None = None) -> dict:
   """Generate (or resume) a dataset in `out`; returns the summary dict (also in summary.json).
 
   source_obj: an already built source (benchmarks reuse its compiled programs; its name must match
   `source`'s). max_seconds: stop after the source call that passes this wall time, with every found
-  shard committed; the dataset stays incomplete (complete False) and a rerun resumes it."""
+  shard committed; the dataset stays incomplete (complete False) and a rerun resumes it.
+  writers: threads packing and writing shards (default min(8, cores - 1))."""
   if episodes_per_task < 1 or num_envs < 1 or shard_size < 1:
     raise GenError("episodes_per_task, num_envs and shard_size must be >= 1")
   partition = canonical_partition(partition)
@@ -211,7 +212,7 @@ def generate(out: str | Path = DEFAULT_OUT, *, tasks: str = "all", episodes_per_
                              "resumed_at_shard": len(manifest["shards"])})
     store.write_json_atomic(root / store.MANIFEST, manifest)
     return _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, log,
-                max_seconds)
+                max_seconds, writers)
 
 
 class _Committer:
@@ -265,7 +266,8 @@ class _Committer:
       self.wait_s += time.perf_counter() - t0
 
 
-def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, log, max_seconds=None):
+def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, log, max_seconds=None,
+         writers=None):
   from tqdm import tqdm
   tasks = plan.tasks
   last = manifest["shards"][-1]["state"] if manifest["shards"] else {}
@@ -281,8 +283,8 @@ def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, lo
   bar = tqdm(total=plan.total, initial=committed, unit="ep", disable=not progress,
              desc="vimajax.gen", dynamic_ncols=True, file=sys.stderr)
 
-  committer = _Committer(root, manifest, cfg)
-  gen_s = 0.0
+  committer = _Committer(root, manifest, cfg, writers)
+  gen_s, tried_run = 0.0, 0
 
   def postfix():
     parts = [f"{schema.TASK_NAMES.index(t) + 1:02d}:{gen_k[t]}" for t in tasks]
@@ -306,8 +308,8 @@ def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, lo
         committer.submit(s, refs, counts, state)
         s += 1
         continue
-      if max_seconds is not None and time.time() - t0 > max_seconds:
-        break
+      if max_seconds is not None and tried_run and time.time() - t0 > max_seconds:
+        break  # every shard complete so far is committed (the branch above runs first)
       need, j = {t: 0 for t in tasks}, slots.start
       while j < plan.total:  # look ahead whole shards until the batch can be filled
         t, k = plan.slot(j)
@@ -324,6 +326,7 @@ def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, lo
       t_gen = time.perf_counter()
       raw = src.generate(requests)
       gen_s += time.perf_counter() - t_gen
+      tried_run += 1
       for b, req in enumerate(requests):
         t = req.task
         next_attempt[t] = req.attempt + 1

@@ -236,6 +236,8 @@ class SimSource(schema.EpisodeSource):
       ids = SEG_FIRST_OBJECT + np.flatnonzero(pl.active)
       e["asset_obj_ids"][a, :len(ids)] = ids
       assets.append((pl, pr.KIND_NAMES[kind], e["asset_obj_ids"][a].copy()))
+    for k in small:
+      e[k] = np.asarray(e[k], specs[k].dtype).reshape(specs[k].shape)
     # observation frames at reset and after every executed step (none for a failed sampling)
     e["_frames"] = n + 1 if bool(ep.ok) else 0
     e["_frame_ids"] = np.where(lay.active, SEG_FIRST_OBJECT + np.arange(S), -1)
