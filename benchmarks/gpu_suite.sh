@@ -31,7 +31,21 @@ stage_prim() {
 stage_model() { python3 -m benchmarks.model --sizes "${MODEL_SIZES:-20M,92M,200M}" --batch 128; }
 stage_train() { python3 -m benchmarks.train --sizes "${TRAIN_SIZES:-2M,20M,200M}" --batch 128; }
 
-declare -A LIMIT=([env]=60 [world]=240 [worldjax]=150 [prim]=200 [model]=150 [train]=180)
+stage_gen() {
+  python3 -m benchmarks.gen --num-envs "${GEN_ENVS:-512,4096,16384}" --max-seconds "${GEN_SECONDS:-240}" \
+    --json "$ART/gen.json"
+}
+stage_oracles() {
+  python3 -m benchmarks.oracles --seeds "${ORACLE_SEEDS:-1000}" --num-envs "${ORACLE_ENVS:-4096}" \
+    --out "$ART/oracles.md" --json "$ART/oracles.json"
+}
+stage_eval() {
+  python3 -m benchmarks.eval --part "${EVAL_PARTS:-oracle,agent}" --size 20M \
+    --episodes-per-task "${EVAL_EPISODES:-200}" --num-envs "${EVAL_ENVS:-1024}" --out "$ART/eval" \
+    --json "$ART/eval.json"
+}
+
+declare -A LIMIT=([env]=60 [world]=240 [worldjax]=150 [prim]=200 [model]=150 [train]=180 [gen]=280 [oracles]=300 [eval]=300)
 
 pack() {
   cp benchmarks/results.csv "$OUT/results.csv" 2>/dev/null
@@ -40,7 +54,7 @@ pack() {
 
 for s in "$@"; do
   if ! declare -F "stage_$s" >/dev/null; then
-    echo "unknown stage $s; valid: env world worldjax prim model train" | tee -a "$OUT/log.txt"; continue
+    echo "unknown stage $s; valid: env world worldjax prim model train gen oracles eval" | tee -a "$OUT/log.txt"; continue
   fi
   lim_var="LIMIT_$s"; lim=${!lim_var:-${LIMIT[$s]:-300}}
   echo "=== $s (limit ${lim}s) $(date -u +%T)" | tee -a "$OUT/log.txt"
