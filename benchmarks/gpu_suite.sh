@@ -28,8 +28,12 @@ stage_prim() {
   python3 -m benchmarks.primitives --backend warp --num-envs "${PRIM_ENVS:-4096}" \
     --trials "${PRIM_TRIALS:-1000}" --max-seconds "${PRIM_SECONDS:-150}"
 }
-stage_model() { python3 -m benchmarks.model --sizes "${MODEL_SIZES:-20M,92M,200M}" --batch 128; }
-stage_train() { python3 -m benchmarks.train --sizes "${TRAIN_SIZES:-2M,20M,200M}" --batch 128; }
+stage_model() {
+  python3 -m benchmarks.model --sizes "${MODEL_SIZES:-20M,92M,200M}" --batch 128 --max-seconds "${MODEL_SECONDS:-120}"
+}
+stage_train() {
+  python3 -m benchmarks.train --sizes "${TRAIN_SIZES:-2M,20M,200M}" --batch 128 --max-seconds "${TRAIN_SECONDS:-150}"
+}
 
 stage_gen() {
   python3 -m benchmarks.gen --num-envs "${GEN_ENVS:-512,4096,16384}" --max-seconds "${GEN_SECONDS:-240}" \
