@@ -91,6 +91,11 @@ class Programs:
     # one end effector in the set: its executor only (a traced choice would run and compile both)
     ees = {t.ee for t in ts.tasks}
     ee = ees.pop() if len(ees) == 1 else None
+    if executor == "physics":
+      from vimajax import primitives as prim
+      pcfg = prim.PrimitiveConfig()
+      if hasattr(prim, "with_model"):  # model-derived gains: host work, outside any trace
+        pcfg = prim.with_model(pcfg, w.m, w.ix.arm_dof)
 
     def poses(es):
       return w.object_poses(es) if executor == "physics" else es
@@ -116,10 +121,10 @@ class Programs:
       if executor == "kinematic":
         pos, quat, st2 = kinematic.execute(ep, st, *es, a, check, ee=ee)
         return (pos, quat), st2, jnp.asarray(False)
-      from vimajax import primitives as prim
       ad = {k: getattr(a, k) for k in ("pose0_position", "pose0_rotation", "pose1_position",
                                        "pose1_rotation")}
-      push, pick = (lambda s: prim.push(w, s, ad)), (lambda s: prim.pick_place(w, s, ad))
+      push = lambda s: prim.push(w, s, ad, pcfg)
+      pick = lambda s: prim.pick_place(w, s, ad, pcfg)
       if ee is None:
         es2, info = jax.lax.cond(ep.layout.ee == L.SPATULA, push, pick, es)
       else:
