@@ -5,12 +5,12 @@ views and zarr writing) at several batch sizes, with a profile split.
     python -m benchmarks.gen --backend warp --num-envs 4 --max-seconds 300 --tasks rotate  # CPU smoke
 
 Per batch size N (each with its own source, i.e. compiled programs and warp buffers for N):
-1. warm-up: one source call of N mixed-task requests (compile + run) -> `compile_s`;
-2. steady: a second identical call -> `batch_s` (and its split); with --oracle-split, the same
-   episodes through a kinematic-executor rollout (oracle + task checks, no physics; one more
-   compile) -> `oracle_only_s`, so physics ~ rollout - oracle_only_s;
-3. a real `gen.generate` run (fresh directory, same source) sized to ~`batches` source calls and
-   capped by its share of the time budget -> `episodes_per_s` = episodes COMMITTED to the zarr
+1. warm-up: one source call of N mixed-task requests (compile + run) -> `compile_s`; with
+   --oracle-split, the same episodes through a kinematic-executor rollout (oracle + task checks,
+   no physics; one more compile) -> `oracle_only_s`, so physics ~ rollout - oracle_only_s;
+2. a real `gen.generate` run (fresh directory, same source, compiled programs reused) sized to
+   ~`batches` source calls and stopped at 80% of what is left of its share of the budget ->
+   `batch_s` (mean source call) and `episodes_per_s` = episodes COMMITTED to the zarr
    store / wall time, and the run's profile: source rollout (oracle + physics), render (frames,
    prompt assets, device object views), source host work, writer-thread time (pack + zarr), and
    the time the generator waited for the writers.
@@ -79,12 +79,8 @@ def bench_size(n, *, tasks, partition, backend, executor, store_rgb, budget_s, b
   cfg = schema.DataConfig(store_rgb=store_rgb)
   src = gen.make_source("sim", cfg, n, backend, executor)
   reqs = _requests(tasks, gen.canonical_partition(partition), n, seed, start=10_000_000)
-  raw, compile_s = _timed(src.generate, reqs)
+  raw, compile_s = _timed(src.generate, reqs)  # compile + one batch
   succ = float(np.mean(raw["success"]))
-  del raw
-  src.timings.clear()
-  raw, batch_s = _timed(src.generate, reqs)
-  steady = dict(src.timings)
   del raw
   oracle_s = float("nan")
   if oracle_split:
@@ -93,24 +89,24 @@ def bench_size(n, *, tasks, partition, backend, executor, store_rgb, budget_s, b
     except Exception as e:  # noqa: BLE001 -- a diagnostic; the benchmark goes on without it
       print(f"[gen n={n}] oracle-only timing failed: {type(e).__name__}: {e}", file=sys.stderr)
   left = budget_s - (time.time() - t_start)
-  n_batches = max(1, min(batches, int(left / max(batch_s, 1e-3)) - 1))
-  per_task = max(1, math.floor(n * n_batches * max(succ, 0.05) * 0.9 / len(tasks)))
+  per_task = max(1, math.floor(n * batches * max(succ, 0.05) * 0.9 / len(tasks)))
   out = os.path.join(root, f"n{n}")
   shutil.rmtree(out, ignore_errors=True)
   src.timings.clear()
   summ = gen.generate(out, tasks=",".join(tasks), episodes_per_task=per_task, partition=partition,
                       seed=seed, num_envs=n, backend=backend, source="sim", store_rgb=store_rgb,
                       shard_size=max(32, min(256, n // 16)), progress=False, log=lambda *a: None,
-                      executor=executor, source_obj=src, max_seconds=max(1.0, left - batch_s))
+                      executor=executor, source_obj=src, max_seconds=max(1.0, 0.8 * left))
   run = summ["this_run"]
   eps = run["committed_episodes"] / run["wall_s"]
   prof = run["profile"]
+  batch_s = prof["source_s"] / max(1, prof.get("source_batches", 1))
   cfg_row = dict(tasks=len(tasks), partition=partition, executor=src.executor, store_rgb=store_rgb,
                  per_task=per_task, complete=summ["complete"], shard_size=max(32, min(256, n // 16)),
                  bytes_per_episode=summ["bytes_per_episode"], writers=prof["writers"])
   row = dict(num_envs=n, backend=src.impl, executor=src.executor, episodes_per_s=eps,
              committed=run["committed_episodes"], wall_s=run["wall_s"], compile_s=compile_s,
-             batch_s=batch_s, batch_success=succ, steady_split=steady, oracle_only_s=oracle_s,
+             batch_s=batch_s, batch_success=succ, oracle_only_s=oracle_s,
              profile=prof, bytes_per_episode=summ["bytes_per_episode"], complete=summ["complete"],
              per_task=per_task)
   if record:
@@ -175,6 +171,8 @@ def main(argv=None) -> int:
       import traceback
       traceback.print_exc()
       rows.append(dict(num_envs=n, error=f"{type(e).__name__}: {e}"))
+    import gc
+    gc.collect()  # the previous size's programs and warp buffers
   info = dict(device=results.device_name(), versions=results.versions(), tasks=tasks,
               store_rgb=a.store_rgb, wall_s=time.time() - t0, rows=rows)
   if a.json:

@@ -69,7 +69,7 @@ def groups(tasks=None):
 def _sample(ts, sampler, level, names, seeds, num_envs):
   """Per task the first `seeds` attempts that sample -> (episodes [N] host, task names [N],
   attempts [N], resampled {task: count})."""
-  from vimajax.tasks import episode_key
+  from vimajax.sim_source import request_keys
   found = {t: [] for t in names}
   resampled = collections.Counter()
   parts, order = [], []
@@ -86,30 +86,34 @@ def _sample(ts, sampler, level, names, seeds, num_envs):
     for s in range(0, len(jobs), num_envs):
       chunk = jobs[s:s + num_envs]
       pad = chunk + [chunk[-1]] * (num_envs - len(chunk))
-      keys = jnp.stack([episode_key(t, level, a, ORACLE_SEED) for t, a in pad])
+      keys = jnp.asarray(request_keys([(t, a, ORACLE_SEED) for t, a in pad], level))
       tids = jnp.asarray([ts.task_id(t) for t, _ in pad], jnp.int32)
       eps = jax.tree.map(np.asarray, jax.device_get(sampler(keys, tids)))
       ok = np.asarray(eps.ok)[:len(chunk)]
+      take = []
       for i, (t, a) in enumerate(chunk):
         if ok[i] and len(found[t]) < seeds:
           found[t].append(a)
-          parts.append((eps, i))
+          take.append(i)
           order.append((t, a))
         elif not ok[i]:
           resampled[t] += 1
-  eps = jax.tree.map(lambda *x: np.stack(x), *[jax.tree.map(lambda y: y[i], e) for e, i in parts])
+      if take:
+        parts.append(jax.tree.map(lambda y: y[np.asarray(take)], eps))
+  eps = jax.tree.map(lambda *x: np.concatenate(x), *parts)
   return eps, [t for t, _ in order], np.asarray([a for _, a in order]), dict(resampled)
 
 
 def run_group(level, names, *, seeds, num_envs, executor, world, log=print) -> dict:
   from vimajax import rollout as R
   from vimajax.policy import oracle_policy
-  from vimajax.tasks import episode_key
+  from vimajax.sim_source import request_keys
   t0 = time.time()
   ts = R.TaskSet(names, level, bonus_steps=0, construction_limit=False)
   sampler = R.make_sampler(ts)
   eps, tasks, attempts, resampled = _sample(ts, sampler, level, names, seeds, num_envs)
   t_sample = time.time() - t0
+  all_keys = request_keys([(t, int(a), ORACLE_SEED) for t, a in zip(tasks, attempts)], level)
   ex = R.KinematicExecutor() if executor == "kinematic" else R.PhysicsExecutor(world)
   roll = R.make_rollout(ts, oracle_policy(ts), ex, include_oracle_goals=True)
   n = len(tasks)
@@ -120,8 +124,8 @@ def run_group(level, names, *, seeds, num_envs, executor, world, log=print) -> d
     idx = np.arange(s, min(s + num_envs, n))
     pad = np.concatenate([idx, np.repeat(idx[-1:], num_envs - len(idx))])
     batch = jax.tree.map(lambda x: jnp.asarray(x[pad]), eps)
-    keys = jnp.stack([jax.random.fold_in(episode_key(tasks[i], level, int(attempts[i]), ORACLE_SEED),
-                                         0x5EED) for i in pad])
+    keys = jax.vmap(lambda k: jax.random.fold_in(k, 0x5EED))(
+        jnp.asarray(all_keys[pad]))
     t = time.time()
     rec = jax.device_get(roll(batch, None, keys))
     dt = time.time() - t

@@ -68,6 +68,26 @@ def world_qpos(world, layout, pos, quat):
   return world.reset_qpos(layout).at[jnp.asarray(world.ix.slot_qpos)].set(slots)
 
 
+def request_keys(jobs, level: str):
+  """Raw keys uint32 [N, 2] of `episode_key(task, level, attempt, seed)` for jobs [(task, attempt,
+  seed)]: one vmapped call per (task, seed) instead of N dispatches."""
+  out = np.zeros((len(jobs), 2), np.uint32)
+  groups = {}
+  for i, (t, a, s) in enumerate(jobs):
+    groups.setdefault((t, int(s)), []).append((i, int(a)))
+  for (t, s), ia in groups.items():
+    idx = np.asarray([i for i, _ in ia])
+    att = jnp.asarray([a for _, a in ia], jnp.int32)
+    out[idx] = np.asarray(_keys_fn(t, level, s)(att))
+  return out
+
+
+@functools.lru_cache(maxsize=None)
+def _keys_fn(task, level, seed):
+  from vimajax.tasks import episode_key
+  return jax.jit(jax.vmap(lambda a: episode_key(task, level, a, seed)))
+
+
 class PerEpisode:
   """An image field of a source batch: compact rows [M, ...] and, per episode, the row of each of
   its leading slots. `x[b]` is episode b padded to `item_shape` with `fill` (what `np.stack` of the
@@ -165,13 +185,12 @@ class SimSource(schema.EpisodeSource):
     levels = {r.level for r in requests}
     if len(levels) != 1:
       raise SimSourceError(f"one partition per batch, got levels {sorted(levels)}")
-    from vimajax.tasks import episode_key
     level = levels.pop()
     names = tuple(sorted({r.task for r in requests}, key=schema.TASK_NAMES.index))
     ts, sampler, roll, qpos_fn = self._program(names, level)
     t0 = time.perf_counter()
     padded = requests + [requests[-1]] * (self.num_envs - len(requests))
-    keys = jnp.stack([episode_key(r.task, level, r.attempt, r.seed) for r in padded])
+    keys = jnp.asarray(request_keys([(r.task, r.attempt, r.seed) for r in padded], level))
     tids = jnp.asarray([ts.task_id(r.task) for r in padded], jnp.int32)
     eps = sampler(keys, tids)
     rkeys = jax.vmap(lambda k: jax.random.fold_in(k, 0x5EED))(keys)
@@ -191,12 +210,16 @@ class SimSource(schema.EpisodeSource):
     self.timings["batches"] += 1
     return out
 
+  @functools.lru_cache(maxsize=1)
+  def _specs(self):
+    specs = schema.field_specs(schema.DataConfig(**{**self.cfg.to_json(), "store_rgb": True}))
+    return specs, [k for k in schema.SOURCE_FIELDS if k not in _IMAGE_FIELDS]
+
   def _plan_one(self, ts, ep, rec) -> dict:
     """One host episode + its Records -> its small SOURCE_FIELDS and the images it needs."""
     from vimajax.tasks import prompts as pr
     cfg = self.cfg
-    specs = schema.field_specs(schema.DataConfig(**{**cfg.to_json(), "store_rgb": True}))
-    small = [k for k in schema.SOURCE_FIELDS if k not in _IMAGE_FIELDS]
+    specs, small = self._specs()
     e = {k: np.zeros(specs[k].shape, specs[k].dtype) for k in small}
     lay = ep.layout
     S = cfg.max_objects
@@ -241,7 +264,7 @@ class SimSource(schema.EpisodeSource):
     # observation frames at reset and after every executed step (none for a failed sampling)
     e["_frames"] = n + 1 if bool(ep.ok) else 0
     e["_frame_ids"] = np.where(lay.active, SEG_FIRST_OBJECT + np.arange(S), -1)
-    e["_assets"], e["prompt"] = assets, prompt
+    e["_assets"], e["prompt"], e["_layout"] = assets, prompt, lay
     return e
 
   def _assemble(self, per, eps, qpos) -> dict:
@@ -249,7 +272,7 @@ class SimSource(schema.EpisodeSource):
     cfg = self.cfg
     items, owners = [], []  # (layout, qpos or None, mode, ids); owner (b, "frame"|"asset", j)
     for b, e in enumerate(per):
-      lay = jax.tree.map(lambda x: x[b], eps.layout)
+      lay = e["_layout"]
       for t in range(e["_frames"]):
         items.append((lay, qpos[b, t], "obs", e["_frame_ids"]))
         owners.append((b, 0, t))
