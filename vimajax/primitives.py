@@ -36,6 +36,7 @@ import numpy as np
 
 from vimajax import ik
 from vimajax import kinematics as kin
+from vimajax import scene
 
 from vimajax.motion import (PICK, POS_HIGH, POS_LOW, PUSH, Ctrl, Plan, PrimitiveConfig,  # noqa: F401
                             Sense, clip_action, control_pick_place, control_push, init_ctrl,
@@ -126,20 +127,21 @@ _INERTIA_CACHE = {}
 
 
 def _arm_inertia(m, arm_dof):
-  """Arm block of the mass matrix [6, 6] and d(tool yaw)/dq [6] at the tip over (0.5, 0, 0.15)."""
+  """Arm block of the mass matrix [6, 6] and d(tool yaw)/dq [6] with the tip over (0.5, 0, 0.15)
+  (host values, cached per model; also when first called inside a trace)."""
   key = (id(m), arm_dof)
   if key not in _INERTIA_CACHE:
-    q, _, _, _ = ik.solve(np.array([0.5, 0.0, 0.15], np.float32), 0.0,
-                          np.asarray(ik_home(), np.float32), wrap=False)
-    q = np.asarray(q, np.float64)
+    with jax.ensure_compile_time_eval():
+      q, _, _, _ = ik.solve(np.array([0.5, 0.0, 0.15], np.float32), 0.0,
+                            np.asarray(scene.HOME_QPOS, np.float32), wrap=False)
+      q = np.asarray(q, np.float64)
+      jy = np.asarray(jax.jacfwd(_tool_yaw)(jnp.asarray(q, jnp.float32)), np.float64)
     d = mujoco.MjData(m)
     d.qpos[:] = m.qpos0
     d.qpos[np.asarray(m.jnt_qposadr)[np.asarray(m.dof_jntid)[list(arm_dof)]]] = q
     mujoco.mj_forward(m, d)
     full = np.zeros((m.nv, m.nv))
     mujoco.mj_fullM(m, d, full)
-    yaw = lambda qq: _tool_yaw(qq)
-    jy = np.asarray(jax.jacfwd(yaw)(jnp.asarray(q, jnp.float32)), np.float64)
     _INERTIA_CACHE[key] = (full[np.ix_(arm_dof, arm_dof)], jy)
   return _INERTIA_CACHE[key]
 
@@ -147,11 +149,6 @@ def _arm_inertia(m, arm_dof):
 def _tool_yaw(q):
   _, r = kin.fk_tool_tip(q)
   return jnp.arctan2(r[1, 0], r[0, 0])
-
-
-def ik_home():
-  from vimajax import scene
-  return scene.HOME_QPOS
 
 
 KINDS = {"pick_place": (plan_pick_place, control_pick_place),
