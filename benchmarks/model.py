@@ -1,6 +1,6 @@
 """Forward+backward throughput and MFU of the policies (bf16 compute, fp32 params).
 
-    python -m benchmarks.model                                 # GPU: VIMA 20M, 92M, 200M, batch 128
+    python -m benchmarks.model                                 # GPU: VIMA 200M, 92M, 20M, batch 128
     python -m benchmarks.model --lm minilm --lm-path cache/minilm   # the pretrained MiniLM weights
     python -m benchmarks.model --sizes 2M --batch 2 --quick --iters 2 --max-seconds 120  # CPU check
 
@@ -21,8 +21,9 @@ included, as executed). MFU = those FLOPs / step time / the device's dense bf16 
 (`peak_flops`: H100/H200 SXM 989 TFLOP/s). XLA's own count (`cost_analysis`, elementwise ops
 included) is recorded too as `mfu_xla`, and `6 * params * tokens` in the row's config for comparison.
 
-Budget: sizes run in the order given; the timed loop stops after `--iters` steps or its share of
-`--max-seconds`, and a size is skipped when the budget is spent. Rows are appended to
+Budget: sizes run in the order given (biggest first by default, so the 200M row comes first);
+the timed loop stops after `--iters` steps or its share of `--max-seconds`, and a size is skipped
+when the budget is spent. Rows are appended to
 benchmarks/results.csv (`benchmarks.results.append`) as each size finishes.
 """
 from __future__ import annotations
@@ -262,7 +263,8 @@ def bench(model_name, size, args, lm, lm_params, lm_label, budget_s) -> dict:
 def main(argv=None) -> int:
   ap = argparse.ArgumentParser(prog="python -m benchmarks.model", description=__doc__.splitlines()[0])
   ap.add_argument("--model", default="vima", choices=list(baselines.MODELS))
-  ap.add_argument("--sizes", default="20M,92M,200M", help=f"comma-separated, of {list(sizes.ALL_SIZES)}")
+  ap.add_argument("--sizes", default="200M,92M,20M",
+                  help=f"comma-separated, of {list(sizes.ALL_SIZES)}; run in this order")
   ap.add_argument("--batch", type=int, default=128)
   ap.add_argument("--steps", type=int, default=8, help="steps per episode (train t_pad)")
   ap.add_argument("--objects", type=int, default=9, help="object slots per view and step")

@@ -1,14 +1,14 @@
 """Training throughput benchmark: samples/s and MFU of the BC train step, and the input pipeline.
 
-  python -m benchmarks.train                  # GPU: VIMA 2M, 20M, 200M, bf16, batch 128, t_pad 8
+  python -m benchmarks.train                  # GPU: VIMA 200M, 20M, 2M, bf16, batch 128, t_pad 8
   python -m benchmarks.train --dataset data/real --lm-path cache/minilm --pretrained-lm
   python -m benchmarks.train --tiny --sizes 2M --steps 3 --max-seconds 240    # CPU check
 
 Per size it appends rows to benchmarks/results.csv (benchmarks/results.py::append):
-  train_bc compile_s (trace + lower + compile), step_s, samples_per_s (trajectories/s), mfu and mfu_xla (when the device's
-  peak is known); input_pipeline samples_per_s (measured through the training iterator) and
-  headroom (pipeline rate / train-step rate; > 1 means the step never waits on input) and
-  headroom_from_batch_cost (workers / mean per-batch cost, what the workers give with a core each).
+  train_bc compile_s (trace + lower + compile), step_s, samples_per_s (trajectories/s), mfu and
+  mfu_xla (when the device's peak is known); input_pipeline samples_per_s (through the training
+  iterator), headroom (pipeline rate / train-step rate; > 1: the step never waits on input) and
+  headroom_from_batch_cost (workers / mean per-batch cost: what the workers give, a core each).
 The train step runs on one fixed batch made by the real pipeline (padded to --t-pad steps) so
 that it measures compute only; the pipeline is timed separately through the same grain iterator
 that training uses, with --workers processes.
@@ -119,22 +119,28 @@ def bench_size(size, args, root, budget_s, log=print) -> dict:
   peak = peak_flops(dev)
   mfu = flops / (step_s * peak * jax.device_count()) if peak else None
   mfu_xla = flops_xla / (step_s * peak * jax.device_count()) if peak else None
-  # The input pipeline alone, through the training iterator (grain worker processes, one read
-  # thread and one buffered batch each). The first 3 * workers + 1 batches (worker start-up and
-  # everything in flight) are skipped so that batches made ahead do not inflate the timed rate.
-  n_skip, n_pipe = 3 * args.workers + 1, max(4, 2 * args.workers)
-  it = ip.train_batches(root, ids, spec, 1, 1 + n_skip + n_pipe, args.workers, 1, 1)
+  # The input pipeline alone, through the training iterator with the training config's workers,
+  # read threads and prefetch. Batches in flight (workers x (threads + prefetch)) are made ahead
+  # while the first one waits for worker start-up; they are skipped (within a share of the budget)
+  # so that they do not inflate the timed rate.
+  n_skip = args.workers * (cfg.num_threads + cfg.prefetch) + 1
+  n_pipe = max(4, 2 * args.workers)
+  it = ip.train_batches(root, ids, spec, 1, 1 + n_skip + n_pipe, args.workers, cfg.num_threads,
+                        cfg.prefetch)
   t0 = time.perf_counter()
-  make_s = [next(it)[1]["make_s"] for _ in range(n_skip)]
+  make_s = [next(it)[1]["make_s"]]
+  while len(make_s) < n_skip and time.perf_counter() - t0 < 0.3 * budget_s:
+    make_s.append(next(it)[1]["make_s"])
+  skipped = len(make_s)
   t1 = time.perf_counter()
   t_first = t1 - t0
   n_got = 0
-  while n_got < n_pipe and (n_got < 2 or time.perf_counter() - t1 < 0.4 * budget_s):
+  while n_got < n_pipe and (n_got < 2 or time.perf_counter() - t1 < 0.3 * budget_s):
     make_s.append(next(it)[1]["make_s"])
     n_got += 1
   pipe_s = (time.perf_counter() - t1) / n_got
   del it
-  leaves = jax.tree_util.tree_leaves_with_path(state.params)
+  leaves = jax.tree_util.tree_leaves_with_path(box["state"].params)  # the first state was donated
   n_lm = sum(x.size for p, x in leaves if getattr(p[0], "key", None) == "lm")
   n_all = sum(x.size for _, x in leaves)
   tokens = args.batch * args.t_pad * (2 * cfg.obs_slots + 1)
@@ -143,7 +149,8 @@ def bench_size(size, args, root, budget_s, log=print) -> dict:
           "trainable_params": n_train, "frozen_params": n_frozen, "lm": cfg.lm.name,
           "lm_weights": ("tiny-random" if cfg.lm.tiny else
                          "random-init" if cfg.lm.random_init else "pretrained"),
-          "workers": args.workers, "matmul_flops_per_step": flops, "xla_flops_per_step": flops_xla,
+          "workers": args.workers, "threads": cfg.num_threads, "prefetch": cfg.prefetch,
+          "pipeline_skipped": skipped, "pipeline_in_flight": n_skip - 1, "matmul_flops_per_step": flops, "xla_flops_per_step": flops_xla,
           "six_n_tokens": 6 * (n_all - n_lm) * tokens, "timed_steps": n_timed,
           "init_s": round(init_s, 2), "dataset": root, "pipeline_batches": n_got,
           "pipeline_startup_s": round(t_first, 2),
@@ -170,12 +177,12 @@ def bench_size(size, args, root, budget_s, log=print) -> dict:
 
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(prog="python -m benchmarks.train", description=__doc__.split("\n")[0])
-  p.add_argument("--sizes", default="2M,20M,200M", help="comma-separated VIMA sizes")
+  p.add_argument("--sizes", default="200M,20M,2M", help="comma-separated VIMA sizes, in run order")
   p.add_argument("--batch", type=int, default=128)
   p.add_argument("--t-pad", type=int, default=8, help="steps per padded episode")
   p.add_argument("--steps", type=int, default=20, help="timed steps at most")
   p.add_argument("--warmup", type=int, default=3)
-  p.add_argument("--workers", type=int, default=min(8, max(1, (os.cpu_count() or 2) // 2)),
+  p.add_argument("--workers", type=int, default=max(1, min(12, (os.cpu_count() or 2) - 4)),
                  help="grain worker processes for the pipeline")
   p.add_argument("--dataset", default="", help=f"default: a synthetic dataset in {SYNTHETIC_DIR}")
   p.add_argument("--lm-path", default="", help="folder with tokenizer.json (+ weights); "

@@ -22,10 +22,12 @@
 #   gen:   EPISODES_PER_TASK [770] (x 13 training tasks = 10,010), GEN_ENVS [1024], GEN_BACKEND
 #          [auto: warp on a GPU], GEN_EXECUTOR [auto: physics on a GPU; kinematic is the fallback],
 #          GEN_SOURCE [sim], GEN_SECONDS [170]: soft budget (stop after the source call that passes
-#          it, shards committed); hard kill at GEN_SECONDS + GEN_GRACE [60]
+#          it, shards committed); hard kill at GEN_SECONDS + GEN_GRACE [60]. If that commits no
+#          episode, GEN_FALLBACK [kinematic; none = off] is tried into $WORK/data-kinematic for
+#          GEN_FALLBACK_SECONDS [120]. Training uses the dataset dir with the most episodes.
 #   train: CONFIG [vima_20m], TRAIN_STEPS [3000], WARMUP [200], LR [3e-4], BATCH [128],
 #          TRAIN_SECONDS [180] (config.max_train_seconds; then final eval + checkpoint), hard kill
-#          at TRAIN_SECONDS + TRAIN_GRACE [90], EVAL_EVERY [200], CKPT_EVERY [500], WORKERS [8],
+#          at TRAIN_SECONDS + TRAIN_GRACE [90], EVAL_EVERY [200], CKPT_EVERY [500], WORKERS [12],
 #          T_BUCKETS ["(8, 16)"], LM_WEIGHTS [auto: pretrained when the MiniLM weights are found
 #          (package or cache/minilm), else random], TINY [0: 1 = CPU-test stand-in encoders]
 #   eval:  EVAL_LEVELS [L1], EVAL_EPISODES [10] per task, EVAL_ENVS [128], EVAL_EXECUTOR
@@ -75,6 +77,48 @@ run_phase() {  # run_phase NAME HARD_LIMIT_S CMD...: time it, record it, then re
   return "$rc"
 }
 
+gen_phase() {  # gen_phase NAME DIR EXECUTOR SOFT_SECONDS
+  # vimajax.gen.generate: max_seconds stops after the source call that passes it with every
+  # finished shard committed (the dataset stays incomplete; a rerun with the same arguments resumes
+  # it). Only the arguments this version of generate() accepts are passed.
+  DATA=$2
+  run_phase "$1" $(($4 + ${GEN_GRACE:-60})) "$PY" - "$2" "$3" "$4" <<EOF
+import inspect, sys, time
+from vimajax import gen
+out, executor, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
+kw = dict(episodes_per_task=${EPISODES_PER_TASK:-770}, num_envs=${GEN_ENVS:-1024},
+          backend="${GEN_BACKEND:-auto}", source="${GEN_SOURCE:-sim}", executor=executor,
+          max_seconds=seconds, progress=False)
+ok = inspect.signature(gen.generate).parameters
+dropped = sorted(k for k in kw if k not in ok)
+if dropped:
+  print(f"real_run: this vimajax.gen.generate has no {dropped}; running without them", flush=True)
+t0 = time.time()
+s = gen.generate(out, **{k: v for k, v in kw.items() if k in ok})
+print(f"real_run: gen returned after {time.time() - t0:.0f} s", flush=True)
+EOF
+}
+
+episodes_in() {  # committed episodes of a dataset dir (0 if none)
+  "$PY" -c "import json, sys
+try:
+  m = json.load(open(sys.argv[1] + '/manifest.json'))
+  print(sum(s['num_episodes'] for s in m['shards']))
+except (OSError, ValueError, KeyError):
+  print(0)" "$1"
+}
+
+pick_data() {  # DATA := the dataset dir under $WORK with the most committed episodes
+  local best=$WORK/data n=0 d c
+  for d in "$WORK"/data "$WORK"/data-*; do
+    [ -d "$d" ] || continue
+    c=$(episodes_in "$d")
+    if [ "$c" -gt "$n" ]; then best=$d; n=$c; fi
+  done
+  DATA=$best
+  log "dataset: $DATA ($n committed episodes)"
+}
+
 log "start: OUT=$OUT WORK=$WORK PHASES=$PHASES python=$PY"
 { nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>/dev/null || true
   "$PY" -c "import jax; print('jax', jax.__version__, jax.devices())"; } 2>&1 | tee -a "$LOG"
@@ -83,25 +127,17 @@ for phase in $PHASES; do
   case $phase in
   gen)
     GEN_SECONDS=${GEN_SECONDS:-170}
-    # vimajax.gen.generate: max_seconds stops after the source call that passes it with every
-    # finished shard committed (the dataset stays incomplete; a rerun resumes it). Only arguments
-    # this version of generate() accepts are passed.
-    run_phase gen $((GEN_SECONDS + ${GEN_GRACE:-60})) "$PY" - "$DATA" <<EOF
-import inspect, sys, time
-from vimajax import gen
-kw = dict(episodes_per_task=${EPISODES_PER_TASK:-770}, num_envs=${GEN_ENVS:-1024},
-          backend="${GEN_BACKEND:-auto}", source="${GEN_SOURCE:-sim}", executor="${GEN_EXECUTOR:-auto}",
-          max_seconds=${GEN_SECONDS}, progress=False)
-ok = inspect.signature(gen.generate).parameters
-dropped = sorted(k for k in kw if k not in ok)
-if dropped:
-  print(f"real_run: this vimajax.gen.generate has no {dropped}; running without them", flush=True)
-t0 = time.time()
-s = gen.generate(sys.argv[1], **{k: v for k, v in kw.items() if k in ok})
-print(f"real_run: gen returned after {time.time() - t0:.0f} s", flush=True)
-EOF
+    gen_phase gen "$WORK/data" "${GEN_EXECUTOR:-auto}" "$GEN_SECONDS"
+    if [ "$(episodes_in "$WORK/data")" = 0 ] && [ "${GEN_FALLBACK:-kinematic}" != none ] \
+       && [ "${GEN_EXECUTOR:-auto}" != "${GEN_FALLBACK:-kinematic}" ]; then
+      log "NOTE: no episode committed with executor ${GEN_EXECUTOR:-auto}; falling back to ${GEN_FALLBACK:-kinematic}"
+      gen_phase gen-fallback "$WORK/data-${GEN_FALLBACK:-kinematic}" "${GEN_FALLBACK:-kinematic}" \
+        "${GEN_FALLBACK_SECONDS:-120}"
+    fi
+    pick_data
     ;;
   train)
+    pick_data
     STEPS=${TRAIN_STEPS:-3000}; WARM=${WARMUP:-200}
     LMW=${LM_WEIGHTS:-auto}
     if [ "$LMW" = auto ]; then
@@ -127,7 +163,7 @@ except FileNotFoundError:
       --config.cosine_steps=$((STEPS > WARM ? STEPS - WARM : 1)) --config.lr="${LR:-3e-4}" \
       --config.batch_size="${BATCH:-128}" --config.max_train_seconds="${TRAIN_SECONDS:-180}" \
       --config.eval_every="${EVAL_EVERY:-200}" --config.checkpoint_every="${CKPT_EVERY:-500}" \
-      --config.log_every="${LOG_EVERY:-50}" --config.num_workers="${WORKERS:-8}" \
+      --config.log_every="${LOG_EVERY:-50}" --config.num_workers="${WORKERS:-12}" \
       --config.t_buckets="${T_BUCKETS:-(8, 16)}" --config.progress=false "${EXTRA[@]}"
     ;;
   eval)

@@ -12,6 +12,7 @@ import optax  # noqa: E402
 import pytest  # noqa: E402
 
 from models import language as lang  # noqa: E402
+from models.lm_export import export_minilm  # noqa: E402
 from models.t5 import relative_position_buckets  # noqa: E402
 
 torch = pytest.importorskip("torch")
@@ -288,7 +289,7 @@ def test_layerwise_lr_decay_in_optimizer(minilm, batch):
 def test_export_float16_copy_loads_close_to_the_package(minilm, batch, tmp_path):
     """export_minilm writes a half-size copy for hosts without the package; it loads through the
     same loader and encodes within float16 rounding of the float32 weights."""
-    sizes = lang.export_minilm(tmp_path / "m", "float16")
+    sizes = export_minilm(tmp_path / "m", "float16")
     assert set(sizes) == {"config.json", "tokenizer.json", "model.safetensors"}
     assert sizes["model.safetensors"] < 0.55 * (lang.minilm_path() / "model.safetensors").stat().st_size
     module, params, tok, _, _ = minilm
@@ -301,17 +302,17 @@ def test_export_float16_copy_loads_close_to_the_package(minilm, batch, tmp_path)
     assert 0 < float(jnp.abs(out - out16).max()) < 2e-2
     assert tok16.tokenize_prompt("Put the {dragged_obj} into the {base_obj}.") == \
             tok.tokenize_prompt("Put the {dragged_obj} into the {base_obj}.")
-    lang.export_minilm(tmp_path / "m", "none")
+    export_minilm(tmp_path / "m", "none")
     assert not (tmp_path / "m" / "model.safetensors").exists()
     with pytest.raises(FileNotFoundError, match="model.safetensors"):
         lang.load_language_model("minilm", tmp_path / "m")
     with pytest.raises(ValueError, match="float16"):
-        lang.export_minilm(tmp_path / "x", "int4")
+        export_minilm(tmp_path / "x", "int4")
 
 
 def test_random_init_module_has_the_checkpoint_tree(minilm, batch, tmp_path):
     """language_model_module: the architecture from config.json alone (random weights)."""
-    lang.export_minilm(tmp_path / "m", "none")
+    export_minilm(tmp_path / "m", "none")
     module, params, _, _, _ = minilm
     rand = lang.language_model_module("minilm", tmp_path / "m", jnp.bfloat16)
     ids, mask = batch
