@@ -22,16 +22,16 @@
 #   gen:   EPISODES_PER_TASK [770] (x 13 training tasks = 10,010), GEN_ENVS [1024], GEN_BACKEND
 #          [auto: warp on a GPU], GEN_EXECUTOR [auto: physics on a GPU; kinematic is the fallback],
 #          GEN_SOURCE [sim], GEN_SECONDS [170]: soft budget (stop after the source call that passes
-#          it, shards committed); hard kill at GEN_SECONDS + GEN_GRACE [60]. If that commits no
+#          it, shards committed); hard kill at GEN_SECONDS + GEN_GRACE [45]. If that commits no
 #          episode, GEN_FALLBACK [kinematic; none = off] is tried into $WORK/data-kinematic for
 #          GEN_FALLBACK_SECONDS [120]. Training uses the dataset dir with the most episodes.
 #   train: CONFIG [vima_20m], TRAIN_STEPS [3000], WARMUP [200], LR [3e-4], BATCH [128],
 #          TRAIN_SECONDS [180] (config.max_train_seconds; then final eval + checkpoint), hard kill
-#          at TRAIN_SECONDS + TRAIN_GRACE [90], EVAL_EVERY [200], CKPT_EVERY [500], WORKERS [12],
+#          at TRAIN_SECONDS + TRAIN_GRACE [60], EVAL_EVERY [200], CKPT_EVERY [500], WORKERS [12],
 #          T_BUCKETS ["(8, 16)"], LM_WEIGHTS [auto: pretrained when the MiniLM weights are found
 #          (package or cache/minilm), else random], TINY [0: 1 = CPU-test stand-in encoders]
-#   eval:  EVAL_LEVELS [L1], EVAL_EPISODES [10] per task, EVAL_ENVS [128], EVAL_EXECUTOR
-#          [kinematic], EVAL_BACKEND [auto], EVAL_SECONDS [90] (hard kill)
+#   eval:  EVAL_LEVELS [L1], EVAL_EPISODES [10] per task, EVAL_ENVS [130: one batch], EVAL_EXECUTOR
+#          [kinematic], EVAL_BACKEND [auto], EVAL_SECONDS [120] (hard kill)
 set -u
 cd "$(dirname "$0")/.."
 OUT=${OUT:-/tmp/real_run/out}
@@ -82,7 +82,7 @@ gen_phase() {  # gen_phase NAME DIR EXECUTOR SOFT_SECONDS
   # finished shard committed (the dataset stays incomplete; a rerun with the same arguments resumes
   # it). Only the arguments this version of generate() accepts are passed.
   DATA=$2
-  run_phase "$1" $(($4 + ${GEN_GRACE:-60})) "$PY" - "$2" "$3" "$4" <<EOF
+  run_phase "$1" $(($4 + ${GEN_GRACE:-45})) "$PY" - "$2" "$3" "$4" <<EOF
 import inspect, sys, time
 from vimajax import gen
 out, executor, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
@@ -156,7 +156,7 @@ except FileNotFoundError:
               --config.model.vit_heads=2 --config.model.vit_output_dim=32
               --config.model.bbox_hidden=32 --config.model.dtype=float32)
     fi
-    run_phase train $((${TRAIN_SECONDS:-180} + ${TRAIN_GRACE:-90})) "$PY" -m train.bc \
+    run_phase train $((${TRAIN_SECONDS:-180} + ${TRAIN_GRACE:-60})) "$PY" -m train.bc \
       --config "${CONFIG:-vima_20m}" --workdir "$RUN" \
       --config.dataset="$DATA" --config.allow_incomplete_dataset=true \
       --config.num_train_steps="$STEPS" --config.warmup_steps="$WARM" \
@@ -168,10 +168,10 @@ except FileNotFoundError:
     ;;
   eval)
     mkdir -p "$RUN/eval"
-    run_phase eval "${EVAL_SECONDS:-90}" bash -c '"$0" -m eval.protocol --levels "$1" --checkpoint "$2" \
+    run_phase eval "${EVAL_SECONDS:-120}" bash -c '"$0" -m eval.protocol --levels "$1" --checkpoint "$2" \
       --episodes-per-task "$3" --num-envs "$4" --executor "$5" --backend "$6" --out "$2/eval" \
       | tee "$2/eval/stdout.txt"; exit "${PIPESTATUS[0]}"' "$PY" "${EVAL_LEVELS:-L1}" "$RUN" \
-      "${EVAL_EPISODES:-10}" "${EVAL_ENVS:-128}" "${EVAL_EXECUTOR:-kinematic}" "${EVAL_BACKEND:-auto}"
+      "${EVAL_EPISODES:-10}" "${EVAL_ENVS:-130}" "${EVAL_EXECUTOR:-kinematic}" "${EVAL_BACKEND:-auto}"
     ;;
   *) log "unknown phase $phase; valid: gen train eval" ;;
   esac
