@@ -131,9 +131,9 @@ def main(argv=None) -> int:
       for level, mean in s["means"].items():
         results.append("eval", f"level_mean/{name}/{level}", mean, "%", backend=backend,
                        num_envs=a.num_envs, config=cfg)
-  if a.json:
-    with open(a.json, "w") as f:
-      json.dump(report, f, indent=1, default=str)
+    if a.json:  # after every part: a run cut short keeps what finished
+      with open(a.json, "w") as f:
+        json.dump(report, f, indent=1, default=str)
   print(json.dumps(report, indent=1, default=str))
   return 0
 

@@ -173,6 +173,10 @@ def main(argv=None) -> int:
       rows.append(dict(num_envs=n, error=f"{type(e).__name__}: {e}"))
     import gc
     gc.collect()  # the previous size's programs and warp buffers
+    if a.json:  # after every size: a stage killed by its time limit keeps what finished
+      with open(a.json, "w") as f:
+        json.dump(dict(device=results.device_name(), tasks=tasks, store_rgb=a.store_rgb,
+                       wall_s=time.time() - t0, rows=rows, partial=True), f, indent=1, default=float)
   info = dict(device=results.device_name(), versions=results.versions(), tasks=tasks,
               store_rgb=a.store_rgb, wall_s=time.time() - t0, rows=rows)
   if a.json:

@@ -216,6 +216,17 @@ def markdown(cells: dict, meta: dict) -> str:
   return "\n".join(lines) + "\n"
 
 
+def _write(a, cells, meta) -> str:
+  md = markdown(cells, meta)
+  if a.out:
+    with open(a.out, "w") as f:
+      f.write(md)
+  if a.json:
+    with open(a.json, "w") as f:
+      json.dump(dict(meta=meta, cells=cells), f, indent=1)
+  return md
+
+
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(prog="python -m benchmarks.oracles", description=__doc__.split("\n")[0])
   p.add_argument("--seeds", type=int, default=1000, help="sampled episodes per task")
@@ -251,17 +262,13 @@ def main(argv=None) -> int:
                   world=world, log=lambda m: print(m, flush=True))
     cells.update(r["cells"])
     infos.append(r["info"])
+    _write(a, cells, dict(executor=executor, backend=impl, device=results.device_name(),
+                          seeds=a.seeds, num_envs=a.num_envs, groups=infos,
+                          wall_s=time.time() - t0, partial=True))  # kept if the run is cut short
   meta = dict(executor=executor, backend=impl, device=results.device_name(), seeds=a.seeds,
               num_envs=a.num_envs, groups=infos, wall_s=time.time() - t0,
               versions=results.versions())
-  md = markdown(cells, meta)
-  print(md)
-  if a.out:
-    with open(a.out, "w") as f:
-      f.write(md)
-  if a.json:
-    with open(a.json, "w") as f:
-      json.dump(dict(meta=meta, cells=cells), f, indent=1)
+  print(_write(a, cells, meta))
   if a.record:
     cfg = dict(seeds=a.seeds, executor=executor, tasks=len(cells))
     for t, c in cells.items():

@@ -176,7 +176,7 @@ def generate(out: str | Path = DEFAULT_OUT, *, tasks: str = "all", episodes_per_
   source_obj: an already built source (benchmarks reuse its compiled programs; its name must match
   `source`'s). max_seconds: stop after the source call that passes this wall time, with every found
   shard committed; the dataset stays incomplete (complete False) and a rerun resumes it.
-  writers: threads packing and writing shards (default min(8, cores - 1))."""
+  writers: threads packing and writing shards (default min(16, cores - 1))."""
   if episodes_per_task < 1 or num_envs < 1 or shard_size < 1:
     raise GenError("episodes_per_task, num_envs and shard_size must be >= 1")
   partition = canonical_partition(partition)
@@ -223,7 +223,7 @@ class _Committer:
   def __init__(self, root, manifest, cfg, workers=None):
     import os
     self.root, self.manifest, self.cfg = root, manifest, cfg
-    self.workers = workers or max(1, min(8, (os.cpu_count() or 2) - 1))
+    self.workers = workers or max(1, min(16, (os.cpu_count() or 2) - 1))
     self.pool = concurrent.futures.ThreadPoolExecutor(self.workers, thread_name_prefix="commit")
     self.pending = collections.deque()
     self.busy_s = 0.0  # summed worker time packing + writing
