@@ -14,8 +14,9 @@ Per batch size N (each with its own source, i.e. compiled programs and warp buff
    store / wall time, and the run's profile: source rollout (oracle + physics), render (frames,
    prompt assets, device object views), source host work, writer-thread time (pack + zarr), and
    the time the generator waited for the writers.
-The budget (`--max-seconds`, all sizes) is split over the sizes still to run; a size whose warm-up
-alone would not fit is skipped and reported. Rows go to benchmarks/results.csv (`--no-record` to
+The budget (`--max-seconds`, all sizes) is split over the sizes still to run (each size compiles
+its own programs: list the most important size first); a size is skipped only when less than 30 s
+are left. Rows are appended as each size finishes and --json is rewritten after every size. Rows go to benchmarks/results.csv (`--no-record` to
 only print); `--json` writes everything measured.
 """
 from __future__ import annotations
@@ -157,7 +158,7 @@ def main(argv=None) -> int:
   for i, n in enumerate(sizes):
     left = a.max_seconds - (time.time() - t0)
     share = left / (len(sizes) - i)
-    if rows and rows[-1].get("compile_s", 0) > left:
+    if left < 30:  # a size that overruns is cut by the caller's hard limit; finished rows stay
       rows.append(dict(num_envs=n, skipped=f"budget: {left:.0f} s left"))
       print(f"[gen n={n}] skipped ({left:.0f} s of the budget left)", flush=True)
       continue
