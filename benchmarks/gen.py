@@ -75,14 +75,24 @@ def oracle_only_s(src, requests) -> float:
 
 
 def bench_size(n, *, tasks, partition, backend, executor, store_rgb, budget_s, batches, root,
-               record, oracle_split=False, seed=0) -> dict:
+               record, oracle_split=False, min_task_success=0.5, seed=0) -> dict:
   t_start = time.time()
   cfg = schema.DataConfig(store_rgb=store_rgb)
   src = gen.make_source("sim", cfg, n, backend, executor)
   reqs = _requests(tasks, gen.canonical_partition(partition), n, seed, start=10_000_000)
   raw, compile_s = _timed(src.generate, reqs)  # compile + one batch
-  succ = float(np.mean(raw["success"]))
+  ok = np.asarray(raw["success"], bool)
   del raw
+  rate = {t: float(np.mean([o for o, r in zip(ok, reqs) if r.task == t])) for t in tasks}
+  # A task whose oracle (almost) never succeeds would stall the interleaved shards (slot j holds
+  # task j % n_tasks): measure without it and report it.
+  excluded = {t: r for t, r in rate.items() if r < min_task_success}
+  tasks = [t for t in tasks if t not in excluded]
+  if excluded:
+    print(f"[gen n={n}] excluded (warm-up success < {min_task_success}): {excluded}", flush=True)
+  if not tasks:
+    raise RuntimeError(f"no task reached success {min_task_success} in the warm-up: {rate}")
+  succ = float(np.mean([rate[t] for t in tasks]))
   oracle_s = float("nan")
   if oracle_split:
     try:
@@ -102,14 +112,15 @@ def bench_size(n, *, tasks, partition, backend, executor, store_rgb, budget_s, b
   eps = run["committed_episodes"] / run["wall_s"]
   prof = run["profile"]
   batch_s = prof["source_s"] / max(1, prof.get("source_batches", 1))
-  cfg_row = dict(tasks=len(tasks), partition=partition, executor=src.executor, store_rgb=store_rgb,
+  cfg_row = dict(tasks=len(tasks), excluded=sorted(excluded), partition=partition,
+                 executor=src.executor, store_rgb=store_rgb,
                  per_task=per_task, complete=summ["complete"], shard_size=max(32, min(256, n // 16)),
                  bytes_per_episode=summ["bytes_per_episode"], writers=prof["writers"])
   row = dict(num_envs=n, backend=src.impl, executor=src.executor, episodes_per_s=eps,
              committed=run["committed_episodes"], wall_s=run["wall_s"], compile_s=compile_s,
              batch_s=batch_s, batch_success=succ, oracle_only_s=oracle_s,
              profile=prof, bytes_per_episode=summ["bytes_per_episode"], complete=summ["complete"],
-             per_task=per_task)
+             per_task=per_task, warmup_success=rate, excluded=excluded)
   if record:
     b = src.impl
     results.append("gen", "successful_episodes_per_s", eps, "ep/s", backend=b, num_envs=n,
@@ -144,6 +155,8 @@ def main(argv=None) -> int:
   p.add_argument("--out-root", default=None, help="where the measured datasets go (then deleted)")
   p.add_argument("--oracle-split", action="store_true",
                  help="also time a kinematic-executor rollout of the batch (one more compile)")
+  p.add_argument("--min-task-success", type=float, default=0.5,
+                 help="leave out (and report) tasks below this warm-up success rate")
   p.add_argument("--no-record", dest="record", action="store_false")
   p.add_argument("--json", default=None, help="write all measurements to this JSON file")
   a = p.parse_args(argv)
@@ -167,7 +180,8 @@ def main(argv=None) -> int:
                              executor=a.executor, store_rgb=a.store_rgb,
                              budget_s=max(share, left if i == len(sizes) - 1 else share),
                              batches=a.batches, root=root, record=a.record,
-                             oracle_split=a.oracle_split))
+                             oracle_split=a.oracle_split,
+                             min_task_success=a.min_task_success))
     except Exception as e:  # noqa: BLE001 -- report and go on with the next size
       import traceback
       traceback.print_exc()
