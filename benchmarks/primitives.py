@@ -120,6 +120,10 @@ def run(backend: str, num_envs: int, num_trials: int, types: list[str], seed: in
       ep, ey = errors(np.asarray(pos[:, 0]), np.asarray(quat[:, 0]), np.asarray(xy1),
                       np.asarray(yaw1), sym)
       ok = (ep < POS_TOL) & (ey < YAW_TOL) & ~np.asarray(info.failed)
+      for i in np.flatnonzero(~ok)[:5]:  # what failed, to find it again (seed, type, batch, env)
+        print(f"[primitives] fail {name} batch {b} env {i}: {1000 * ep[i]:.1f} mm, "
+              f"{np.degrees(ey[i]):.1f} deg, steps {int(info.steps[i])}, "
+              f"failed {bool(info.failed[i])}, grasped {bool(info.grasped[i])}")
       ok_l.append(ok)
       steps_l.append(np.asarray(info.steps))
       ep_l.append(ep)

@@ -1,8 +1,9 @@
-"""Pick-place and push in MJX physics: carried to the commanded pose, pushed along the segment,
-out-of-bounds actions clipped, NaN actions / NaN physics flagged without spreading.
+"""Pick-place and push in MJX physics: carried to the commanded pose per object type, pushed along
+the segment, out-of-bounds actions clipped, NaN actions / NaN physics flagged without spreading.
 
-One compiled batch per primitive (module fixtures); a small world (3 object slots) keeps the
-MJX compile short on the CPU.
+The default tests run the batched primitive (`batch_run`) on MJX-Warp, which runs on this CPU and
+compiles in ~15 s (MJX-JAX takes minutes: its variant is marked slow). One batch per primitive
+(module fixtures); a small world (3 object slots).
 """
 import jax
 import jax.numpy as jnp
@@ -22,10 +23,15 @@ def _type(name):
   return next(i for i, o in enumerate(E.OBJECTS) if o.name == name)
 
 
+def _size(name):
+  o = E.OBJECTS[_type(name)]
+  return tuple(o.size_high if o.size_follows_sample else o.extent)
+
+
 def _layout(objs, ee=L.SUCTION):
   lay = L.Layout.empty(NUM_SLOTS)
-  for i, (name, size, xy, yaw) in enumerate(objs):
-    t = _type(name)
+  for i, (name, xy, yaw) in enumerate(objs):
+    t, size = _type(name), _size(name)
     lay = lay.replace(
         obj_type=lay.obj_type.at[i].set(t), size=lay.size.at[i].set(jnp.array(size)),
         pos=lay.pos.at[i].set(jnp.array([xy[0], xy[1], size[2] / 2])),
@@ -44,7 +50,7 @@ def _action(p0, yaw0, p1, yaw1):
 
 
 def _stack(items):
-  return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *items)
+  return jax.tree_util.tree_map(lambda *x: jnp.stack([jnp.asarray(v) for v in x]), *items)
 
 
 def _yaw_of(quat_wxyz):
@@ -53,123 +59,178 @@ def _yaw_of(quat_wxyz):
 
 
 def _angle_diff(a, b, symmetry):
-  d = (a - b) % symmetry if symmetry > 0 else 0.0
-  return min(d, symmetry - d) if symmetry > 0 else 0.0
+  """Folded yaw difference; symmetry 0 ignores rotation (spec §6)."""
+  if symmetry <= 0:
+    return 0.0
+  d = (a - b) % symmetry
+  return min(d, symmetry - d)
+
+
+# (object, spawn xy, spawn yaw, place xy, tool yaw at pick, tool yaw at place): picked at the
+# object's centre; large turns, far corners, letters, small and flat blocks.
+PICKS = [
+    ("block", (0.5, -0.2), 0.3, (0.4, 0.25), 0.3, 1.2),
+    ("letter A", (0.62, 0.15), 0.0, (0.35, -0.3), 0.0, -2.8),
+    ("shorter block", (0.35, 0.0), -0.5, (0.65, -0.1), 0.0, 2.5),
+    ("small block", (0.45, 0.3), 0.0, (0.7, -0.35), 1.0, -1.0),
+    ("letter G", (0.68, -0.3), 1.0, (0.32, 0.35), 0.0, 3.0),
+    ("L-shaped block", (0.4, -0.35), -2.0, (0.6, 0.1), 0.5, -0.7),
+    ("heart", (0.55, 0.05), 0.7, (0.45, -0.15), 0.0, 1.5),
+]
+N = len(PICKS) + 3  # + out-of-bounds place, NaN action, NaN physics
 
 
 @pytest.fixture(scope="module")
 def world():
-  w = W.World(W.WorldConfig(num_slots=NUM_SLOTS))
-  ipos = np.asarray(w.m.body_ipos)[w.ix.slot_body]
-  if np.abs(ipos).max() > 0:
-    # TODO(world): scene.py compiles the slot bodies with body_ipos = body_pos (e.g. (10, 10, 1)),
-    # so gravity acts metres from the object frame and a released object tips and skates away.
-    # Remove this once scene.py sets ipos = 0 explicitly.
-    w.m.body_ipos[w.ix.slot_body] = 0.0
-    w.mx = w.mx.replace(body_ipos=jnp.asarray(w.m.body_ipos, w.mx.body_ipos.dtype))
-  return w
+  return W.World(W.WorldConfig(impl="warp", num_slots=NUM_SLOTS, num_envs=N))
 
 
-# (object, size, spawn xy, spawn yaw, pick xy, yaw0, place xy, yaw1)
-PICKS = [
-    ("block", (0.07, 0.07, 0.07), (0.5, -0.2), 0.3, (0.5, -0.2), 0.3, (0.4, 0.25), 1.2),
-    ("letter A", (0.0898, 0.1025, 0.0327), (0.62, 0.15), 0.0, (0.62, 0.15), 0.0, (0.35, -0.3), -1.0),
-    ("shorter block", (0.07, 0.07, 0.03), (0.35, 0.0), -0.5, (0.35, 0.0), 0.0, (0.65, -0.1), 2.5),
-]
+def _pick_inputs():
+  layouts, actions = [], []
+  for name, xy, yaw, p1, y0, y1 in PICKS:
+    layouts.append(_layout([(name, xy, yaw)]))
+    actions.append(_action(xy, y0, p1, y1))
+  block = [("block", (0.55, 0.0), 0.0)]
+  layouts.append(_layout(block))
+  actions.append(_action((0.55, 0.0), 0.0, (0.1, 0.9), 0.0))  # place clipped to (0.25, 0.5)
+  layouts.append(_layout(block))
+  nan = _action((0.55, 0.0), 0.0, (0.4, 0.2), 0.0)
+  nan["pose1_position"] = np.array([np.nan, 0.2], np.float32)
+  actions.append(nan)
+  layouts.append(_layout(block))
+  actions.append(_action((0.55, 0.0), 0.0, (0.4, 0.2), 0.0))
+  return _stack(layouts), _stack(actions)
 
 
 @pytest.fixture(scope="module")
 def pick_batch(world):
-  """Runs one batch: the PICKS, an out-of-bounds place, a NaN action, and an env with NaN physics."""
-  layouts, actions = [], []
-  for name, size, xy, yaw, p0, y0, p1, y1 in PICKS:
-    layouts.append(_layout([(name, size, xy, yaw)]))
-    actions.append(_action(p0, y0, p1, y1))
-  layouts.append(_layout([("block", (0.07, 0.07, 0.07), (0.55, 0.0), 0.0)]))
-  actions.append(_action((0.55, 0.0), 0.0, (0.1, 0.9), 0.0))  # place clipped to (0.25, 0.5)
-  layouts.append(_layout([("block", (0.07, 0.07, 0.07), (0.55, 0.0), 0.0)]))
-  nan = _action((0.55, 0.0), 0.0, (0.4, 0.2), 0.0)
-  nan["pose1_position"] = np.array([np.nan, 0.2], np.float32)
-  actions.append(nan)
-  layouts.append(_layout([("block", (0.07, 0.07, 0.07), (0.55, 0.0), 0.0)]))
-  actions.append(_action((0.55, 0.0), 0.0, (0.4, 0.2), 0.0))
-  lay = _stack(layouts)
+  """One batch: the PICKS, an out-of-bounds place, a NaN action, an env with NaN physics."""
+  lay, act = _pick_inputs()
   state = world.batch_reset(lay)
-  # The last env's physics is broken: NaN velocities.
-  qvel = state.data.qvel.at[-1].set(jnp.nan)
+  qvel = state.data.qvel.at[-1].set(jnp.nan)  # the last env's physics is broken
   state = state.replace(data=state.data.replace(qvel=qvel))
-  act = _stack([{k: jnp.asarray(v) for k, v in a.items()} for a in actions])
-  run = jax.jit(jax.vmap(lambda s, a: P.pick_place(world, s, a)))
-  out, info = run(state, act)
-  return state, out, jax.device_get(info), world.object_poses
+  out, info = jax.jit(lambda s, a: P.batch_run(world, s, a, "pick_place"))(state, act)
+  pos, quat = jax.jit(jax.vmap(world.object_poses))(out)
+  return state, out, jax.device_get(info), np.asarray(pos), np.asarray(quat)
 
 
-@pytest.mark.slow  # MJX compile: 3-10 min on the shared 2-core CPU (seconds once cached)
-def test_pick_place_carries_objects_to_the_commanded_pose(world, pick_batch):
-  _, out, info, _ = pick_batch
-  pos, quat = jax.vmap(world.object_poses)(out)
-  pos, quat = np.asarray(pos), np.asarray(quat)
-  for i, (name, size, xy, yaw, p0, y0, p1, y1) in enumerate(PICKS):
+def _check_picks(info, pos, quat):
+  for i, (name, xy, yaw, p1, y0, y1) in enumerate(PICKS):
     assert bool(info.grasped[i]) and not bool(info.failed[i]), (name, info)
-    assert bool(info.settled[i])
-    target_xy = np.array(xy) + np.array(p1) - np.array(p0)
-    target_yaw = yaw + y1 - y0
-    err_pos = np.linalg.norm(pos[i, 0, :2] - target_xy)
+    assert bool(info.settled[i]), name
+    err_pos = np.linalg.norm(pos[i, 0, :2] - np.array(p1))
     sym = E.OBJECTS[_type(name)].symmetry
-    err_yaw = _angle_diff(_yaw_of(quat[i, 0]), target_yaw, sym if sym > 0 else 2 * np.pi)
+    err_yaw = _angle_diff(_yaw_of(quat[i, 0]), yaw + y1 - y0, sym)
     print(f"\n{name}: {int(info.steps[i])} steps, {err_pos * 1000:.1f} mm, "
           f"{np.degrees(err_yaw):.2f} deg")
-    assert err_pos < POS_TOL and err_yaw < YAW_TOL
-    assert abs(pos[i, 0, 2] - size[2] / 2) < 0.01  # resting on the table, not tipped over
-    assert int(info.steps[i]) <= P.PrimitiveConfig().max_steps
+    assert err_pos < POS_TOL and err_yaw < YAW_TOL, name
+    assert abs(pos[i, 0, 2] - _size(name)[2] / 2) < 0.005, name  # on the table, upright
+    assert int(info.steps[i]) <= 200, name  # issue 3 step budget
 
 
-@pytest.mark.slow  # MJX compile: 3-10 min on the shared 2-core CPU (seconds once cached)
-def test_out_of_bounds_action_is_clipped(world, pick_batch):
-  _, out, info, _ = pick_batch
-  pos, _ = world.object_poses(jax.tree_util.tree_map(lambda x: x[3], out))
-  assert bool(info.grasped[3]) and not bool(info.failed[3])
-  np.testing.assert_allclose(np.asarray(pos[0, :2]), [0.25, 0.5], atol=POS_TOL)
+def test_pick_place_carries_each_type_to_the_commanded_pose(pick_batch):
+  _, _, info, pos, quat = pick_batch
+  _check_picks(info, pos, quat)
 
 
-@pytest.mark.slow  # MJX compile: 3-10 min on the shared 2-core CPU (seconds once cached)
-def test_nan_action_fails_without_moving(world, pick_batch):
-  state, out, info, _ = pick_batch
-  assert bool(info.failed[4]) and int(info.steps[4]) == 0
-  np.testing.assert_array_equal(np.asarray(out.data.qpos[4]), np.asarray(state.data.qpos[4]))
+def test_out_of_bounds_action_is_clipped(pick_batch):
+  _, _, info, pos, _ = pick_batch
+  i = len(PICKS)
+  assert bool(info.grasped[i]) and not bool(info.failed[i])
+  np.testing.assert_allclose(pos[i, 0, :2], [0.25, 0.5], atol=POS_TOL)
 
 
-@pytest.mark.slow  # MJX compile: 3-10 min on the shared 2-core CPU (seconds once cached)
-def test_nan_physics_is_flagged_and_reset_without_spreading(world, pick_batch):
-  state, out, info, _ = pick_batch
-  assert bool(info.failed[5])
-  assert np.all(np.isfinite(np.asarray(out.data.qpos))) and np.all(np.isfinite(np.asarray(out.data.qvel)))
-  pos, _ = world.object_poses(jax.tree_util.tree_map(lambda x: x[5], out))
-  np.testing.assert_allclose(np.asarray(pos[0]), [0.55, 0.0, 0.035], atol=1e-3)  # reset layout
+def test_nan_action_fails_without_moving(pick_batch):
+  state, out, info, _, _ = pick_batch
+  i = len(PICKS) + 1
+  assert bool(info.failed[i]) and int(info.steps[i]) == 0
+  np.testing.assert_array_equal(np.asarray(out.data.qpos[i]), np.asarray(state.data.qpos[i]))
 
 
-def test_action_validation_names_the_keys():
+def test_nan_physics_is_flagged_and_reset_without_spreading(pick_batch):
+  _, out, info, pos, _ = pick_batch
+  i = len(PICKS) + 2
+  assert bool(info.failed[i])
+  assert np.all(np.isfinite(np.asarray(out.data.qpos)))
+  assert np.all(np.isfinite(np.asarray(out.data.qvel)))
+  np.testing.assert_allclose(pos[i, 0], [0.55, 0.0, 0.035], atol=1e-3)  # its layout again
+  assert not np.any(info.failed[:len(PICKS)])  # the others finished
+
+
+def test_unknown_primitive_and_bad_action_name_the_choices(world):
   with pytest.raises(KeyError, match="pose0_position"):
     P.clip_action({"pose1_position": np.zeros(2)})
+  with pytest.raises(ValueError, match="pick_place, push"):
+    P.batch_run(world, None, None, "grasp")
+  with pytest.raises(ValueError, match="while, scan"):
+    P.run(world, None, None, "push", loop="for")
 
 
-@pytest.mark.slow  # MJX compile: 3-10 min on the shared 2-core CPU (seconds once cached)
-def test_push_moves_a_small_block_along_the_segment(world):
-  size = (0.03, 0.03, 0.03)
-  lay = _stack([_layout([("small block", size, (0.5, 0.0), 0.0)], ee=L.SPATULA),
-                _layout([("small block", size, (0.45, 0.2), 0.0)], ee=L.SPATULA)])
-  acts = _stack([{k: jnp.asarray(v) for k, v in _action((0.45, 0.0), 0.0, (0.65, 0.0), 0.0).items()},
-                 {k: jnp.asarray(v) for k, v in
-                  _action((0.45, 0.14), 1.0, (0.45, 0.40), 0.0).items()}])
+# (spawn xy, spawn yaw, push start, push end): the small block sits on the segment, a face
+# towards the blade; the blade stops 5 cm short of the end, so the block (1.5 cm half size) ends
+# about 3.25 cm short of it. (Corner first, the 1 g block is kicked off the line: see below.)
+PUSHES = [
+    ((0.5, 0.0), 0.0, (0.45, 0.0), (0.65, 0.0)),
+    ((0.45, 0.2), 0.0, (0.45, 0.14), (0.45, 0.40)),
+    ((0.6, -0.25), 0.0, (0.65, -0.25), (0.4, -0.25)),
+    ((0.6, -0.1), np.pi / 4, (0.65, -0.05), (0.4, -0.3)),  # oblique: see test_push_oblique
+    ((0.3984, 0.2887), -0.2857, (0.36, 0.3), (0.7, 0.2)),  # oblique
+]
+OBLIQUE = (3, 4)  # PUSHES indices not along a world axis
+
+
+@pytest.fixture(scope="module")
+def push_batch(world):
+  items = [PUSHES[i % len(PUSHES)] for i in range(N)]
+  lay = _stack([_layout([("small block", xy, yaw)], ee=L.SPATULA) for xy, yaw, _, _ in items])
+  act = _stack([_action(p0, 1.0, p1, 0.0) for _, _, p0, p1 in items])  # quaternions are ignored
   state = world.batch_reset(lay)
-  out, info = jax.jit(jax.vmap(lambda s, a: P.push(world, s, a)))(state, acts)
-  info = jax.device_get(info)
-  pos, _ = jax.vmap(world.object_poses)(out)
-  pos = np.asarray(pos)[:, 0]
-  print(f"\npush: steps {info.steps}, final {pos[:, :2]}")
-  assert not np.any(info.failed) and np.all(info.settled)
-  # Along +x: the blade stops 5 cm short of 0.65 (front face at 0.6025); the 1 g block ends ahead
-  # of it, not flung past the commanded end by more than 2 cm.
-  assert 0.6025 + 0.015 - 0.005 < pos[0, 0] < 0.65 + 0.02 and abs(pos[0, 1]) < 0.01
-  # Along +y (the given quaternions are ignored: the blade turns to face +y).
-  assert 0.35 + 0.015 - 0.005 < pos[1, 1] < 0.40 + 0.02 and abs(pos[1, 0] - 0.45) < 0.01
+  out, info = jax.jit(lambda s, a: P.batch_run(world, s, a, "push"))(state, act)
+  pos, _ = jax.jit(jax.vmap(world.object_poses))(out)
+  return jax.device_get(info), np.asarray(pos)[:, 0]
+
+
+def _push_ok(info, pos, i):
+  _, _, p0, p1 = PUSHES[i % len(PUSHES)]
+  p0, p1 = np.array(p0), np.array(p1)
+  d = (p1 - p0) / np.linalg.norm(p1 - p0)
+  rel = pos[i, :2] - p1
+  along, across = rel @ d, rel[0] * d[1] - rel[1] * d[0]
+  print(f"push {i}: {int(info.steps[i])} steps, {along * 100:.1f} cm along the end, "
+        f"{across * 100:.1f} cm aside")
+  # Ahead of the stopped blade (front face 4.75 cm short of p1, block half size 1.5 cm), not
+  # flung past the commanded end by more than 1 cm, on the line within 1 cm, and settled.
+  return (-0.0325 - 0.005 < along < 0.01 and abs(across) < 0.01 and not info.failed[i]
+          and info.settled[i])
+
+
+def test_push_moves_a_small_block_along_the_segment(push_batch):
+  info, pos = push_batch
+  for i in range(N):
+    if i % len(PUSHES) not in OBLIQUE:
+      assert _push_ok(info, pos, i), i
+
+
+@pytest.mark.xfail(strict=True, reason="known: pushed obliquely to the world axes (16, 45 deg), "
+                   "the 1 g small block is kicked ahead of the blade (~2x its speed, hopping), "
+                   "off the line or again and again until the push times out")
+def test_push_oblique(push_batch):
+  info, pos = push_batch
+  assert all(_push_ok(info, pos, i) for i in range(N) if i % len(PUSHES) in OBLIQUE)
+
+
+@pytest.mark.xfail(strict=True, reason="known: pushes of 20-30 cm take 170-230 steps (the 1 g "
+                   "block is kicked ahead and the retreat waits for it to settle)")
+def test_push_within_the_step_budget(push_batch):
+  info, _ = push_batch
+  assert np.all(info.steps <= 200), info.steps
+
+
+@pytest.mark.slow  # MJX-JAX compile: 3-10 min on the shared 2-core CPU (seconds once cached)
+def test_pick_place_on_mjx_jax_one_env_vmapped():
+  w = W.World(W.WorldConfig(num_slots=NUM_SLOTS))
+  lay, act = _pick_inputs()
+  state = w.batch_reset(lay)
+  out, info = jax.jit(jax.vmap(lambda s, a: P.pick_place(w, s, a)))(state, act)
+  pos, quat = jax.vmap(w.object_poses)(out)
+  _check_picks(jax.device_get(info), np.asarray(pos), np.asarray(quat))

@@ -1,7 +1,7 @@
-"""Motion plans and per-step controllers of the VIMA primitives (spec §1.5, §1.6), on ONE env.
+"""Configuration, state and motion plans of the VIMA primitives (spec §1.5, §1.6), on ONE env.
 
-Pure functions of arrays: no world, no physics. `vimajax.primitives` runs them in the MJX world.
-See `vimajax.primitives` for the stages.
+Pure functions of arrays: no world, no physics. The per-step controllers are in
+`vimajax.control`; `vimajax.primitives` runs both in the MJX world (and describes the stages).
 """
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ from vimajax import kinematics as kin
 
 POS_LOW, POS_HIGH = (0.25, -0.5), (0.75, 0.5)  # §1.5 action bounds (x, y)
 PICK, PUSH = 0, 1
+ST_APPROACH, ST_CARRY, ST_PLACE, ST_RETREAT, ST_DONE = 0, 1, 2, 3, 4  # controller stages
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,6 +35,7 @@ class PrimitiveConfig:
   slow_zone: float = 0.015  # m above the expected contact kept by the hover height
   hover: float = 0.015  # m above the slow zone where the tip waits until it is over its target
   align_tol: float = 0.001  # m: tip within this of the target xy before the final descent
+  hover_wait: int = 16  # steps: ... or after waiting this long at the hover height
   clearance: float = 0.03  # m kept between the carried bottom and every object top
   lift_clear: float = 0.01  # m the held object rises before the move across starts
   swing_speed: float = 0.03  # m/s: the held object swings slower than this before the descent
@@ -42,7 +44,12 @@ class PrimitiveConfig:
   min_blend_steps: int = 20
   push_speed: float = 0.6  # m/s, cruise speed of the push
   push_accel: float = 6.0  # m/s^2 speeding up behind the objects
-  push_decel: float = 2.5  # m/s^2 slowing down: below friction (0.5 g) so objects stop with it
+  push_decel: float = 4.0  # m/s^2 slowing down: below friction (~g) so objects stop with it
+  push_touch_speed: float = 0.15  # m/s: blade speed when it meets an object
+  push_brake: float = 3.0  # m/s^2: braking towards the next object ahead
+  touch_gap: float = 0.004  # m: an object nearer than this to the blade counts as being pushed
+  blade_half_width: float = 0.025
+  blade_half_thickness: float = 0.0025
   settle_speed: float = 5e-3
   release_spin: float = 0.1  # rad/s: release once the held object turns slower than this ...
   release_speed: float = 0.02  # m/s: ... and moves slower than this (no bounce on release) ...
@@ -76,6 +83,8 @@ class Sense:
   xy: jnp.ndarray  # [S, 2] object centres
   top: jnp.ndarray  # [S] highest point of each active object (-1 inactive)
   radius: jnp.ndarray  # [S] footprint radius
+  half_xy: jnp.ndarray  # [S, 2] footprint half size (object frame)
+  yaw: jnp.ndarray  # [S] object yaw
   speed: jnp.ndarray  # [] max linear speed of the movable objects
   bad: jnp.ndarray  # bool [] non-finite physics state
 
@@ -89,6 +98,7 @@ class Ctrl:
   z: jnp.ndarray  # [] commanded tool-tip height
   vz: jnp.ndarray  # [] its rate (m/s)
   down: jnp.ndarray  # bool [] the final descent of the stage has begun (latched)
+  wait: jnp.ndarray  # int32 [] steps the stage has waited with its blend done
   q_start: jnp.ndarray  # [6]
   q_ref: jnp.ndarray  # [6] previous joint reference (for the velocity feed-forward)
   q_ref2: jnp.ndarray  # [6] the one before (for the acceleration feed-forward)
@@ -208,172 +218,11 @@ def plan_push(cfg: PrimitiveConfig, action: dict, q_start) -> Plan:
               ok0 & ok1 & jnp.all(oks) & ~bad)
 
 
-# ------------------------------------------------------------------------------------ control
-ST_APPROACH, ST_CARRY, ST_PLACE, ST_RETREAT, ST_DONE = 0, 1, 2, 3, 4
-
-
-def _track(cfg, c, target, h_contact):
-  """Commanded tip height one step on toward `target`, with the speed and acceleration bounded
-  (a step in speed would kick the servos), arriving at rest, and going down no faster than
-  v_slow + the braking speed for `h_contact` m above the expected contact. -> (z [], vz [])."""
-  a, dt = cfg.z_accel, cfg.dt
-  err = target - c.z
-  cap = jnp.where(err < 0, jnp.minimum(
-      cfg.v_fast, jnp.sqrt(cfg.v_slow ** 2 + 2 * cfg.contact_decel * jnp.maximum(h_contact, 0.0))),
-      cfg.v_up)
-  v_des = jnp.sign(err) * jnp.minimum(cap, jnp.sqrt(2 * a * jnp.abs(err)))
-  vz = jnp.clip(v_des, c.vz - a * dt, c.vz + a * dt)
-  z = c.z + vz * dt
-  over = (target - z) * err <= 0  # reached or passed: stop on it
-  z = jnp.where(over, target, z)
-  return z, (z - c.z) / dt
-
-
-def _aligned(cfg, u, tip_xy, xy):
-  """The blend is done and the tip is within `align_tol` of xy: the final descent may start
-  (a contact made on the way in would grasp, or push, off-centre)."""
-  return (u >= 1.0) & (jnp.linalg.norm(tip_xy - xy) < cfg.align_tol)
-
-
-def _approach(cfg, plan, c, sn, floor):
-  """Stage A: blend to column 0 while descending to the hover height, then (aligned) down.
-  -> (u, z, vz, ctrl)."""
-  u = jnp.minimum(c.u + 1.0 / plan.blend0, 1.0)
-  top0 = _top_at(sn, plan.xy0, -1)
-  clear = _max_top(sn, -1) + cfg.clearance
-  hover = jnp.maximum(top0 + cfg.slow_zone + cfg.hover, clear)
-  down = c.down | _aligned(cfg, u, sn.tip_xy, plan.xy0)
-  target = jnp.where(down, floor, jnp.maximum(hover, floor))
-  z, vz = _track(cfg, c, target, c.z - top0)
-  q = c.q_start + (_at_height(cfg, plan.col0, z) - c.q_start) * _minjerk(u)
-  return u, z, vz, down, q
-
-
-def _control_pick_place(cfg: PrimitiveConfig, plan: Plan, c: Ctrl, sn: Sense):
-  """One control step. -> (Ctrl, ctrl [6], attach bool [], attach slot int32 [], release bool [])."""
-  nxt = lambda **kw: c.replace(t=c.t + 1, steps=c.steps + 1, **kw)
-  floor = jnp.float32(cfg.column[-1])
-  # A: approach and descend until the tip touches anything.
-  ua, za, vza, dna, qa = _approach(cfg, plan, c, sn, floor)
-  touch = sn.tip_any
-  attach = (c.stage == ST_APPROACH) & touch & (sn.tip_slot >= 0)
-  # B: lift until clear, blend to column 1, descend until the held object touches.
-  hold = jnp.maximum(sn.tip_z - sn.held_bottom, 0.005)
-  clear_b = _max_top(sn, sn.held) + hold + cfg.clearance
-  lifted = sn.held_bottom >= _max_top(sn, sn.held) + cfg.lift_clear
-  go = (c.u > 0.0) | lifted  # once started, the blend never stops
-  ub = jnp.where(go, jnp.minimum(c.u + 1.0 / plan.blend1, 1.0), c.u)
-  top1 = _top_at(sn, plan.xy1, sn.held)
-  # Carried at the hover height over the place point (at least clear of every object), then,
-  # once over it, down until the held object touches.
-  hover = jnp.maximum(top1 + hold + cfg.slow_zone + cfg.hover, clear_b)
-  dnb = c.down | (_aligned(cfg, ub, sn.tip_xy, plan.xy1) & (sn.speed < cfg.swing_speed))
-  target = jnp.where(dnb, floor, hover)
-  zb, vzb = _track(cfg, c, target, sn.held_bottom - top1)
-  sb = _minjerk(ub)
-  qb = (1 - sb) * _at_height(cfg, plan.col0, zb) + sb * _at_height(cfg, plan.col1, zb)
-  placed = (c.u >= 1.0) & sn.held_touch
-  lost = sn.held < 0  # nothing held: go back up over the pick point (§1.6 step 7)
-  # PLACE: resting on the surface, hold still until the object stops turning (its VIMA inertia
-  # of 1 kg m^2 would keep any spin after release), then release.
-  still = (sn.held_spin < cfg.release_spin) & (sn.speed < cfg.release_speed) & (c.t >= 2)
-  release = (c.stage == ST_PLACE) & (still | (c.t >= cfg.release_wait))
-  # C: retreat above every object, wait for the objects to settle.
-  z_ret = jnp.minimum(_max_top(sn, -1) + cfg.retreat, cfg.top_height)
-  zc, vzc = _track(cfg, c, jnp.maximum(z_ret, c.z), 1.0)
-  sc = _minjerk(c.u)
-  qc = (1 - sc) * _at_height(cfg, plan.col0, zc) + sc * _at_height(cfg, plan.col1, zc)
-  finished = (c.z >= z_ret - 1e-4) & (sn.speed < cfg.settle_speed) & (c.t >= 2)
-
-  st = c.stage
-  qp = _at_height(cfg, plan.col1, c.z)
-  ctrl = jnp.where(st == ST_APPROACH, qa, jnp.where(st == ST_CARRY, qb,
-                                                    jnp.where(st == ST_PLACE, qp, qc)))
-  new = jnp.where(st == ST_APPROACH, jnp.where(touch, ST_CARRY, st),
-                  jnp.where(st == ST_CARRY,
-                            jnp.where(lost, ST_RETREAT, jnp.where(placed, ST_PLACE, st)),
-                            jnp.where(st == ST_PLACE, jnp.where(release, ST_RETREAT, st),
-                                      jnp.where(finished, ST_DONE, st))))
-  u = jnp.where(st == ST_APPROACH, jnp.where(touch, 0.0, ua),
-                jnp.where(st == ST_CARRY, jnp.where(lost, 0.0, ub), c.u))
-  z_rest = sn.tip_z + cfg.place_lift  # hold where it touched: pressing on would tilt it
-  z = jnp.where(st == ST_APPROACH, za, jnp.where(st == ST_CARRY, jnp.where(placed, z_rest, zb),
-                                                 jnp.where(st == ST_PLACE, c.z, zc)))
-  vz = jnp.where(st == ST_APPROACH, jnp.where(touch, 0.0, vza), jnp.where(st == ST_CARRY, jnp.where(placed, 0.0, vzb),
-                                                  jnp.where(st == ST_PLACE, 0.0, vzc)))
-  down = jnp.where(new != st, False, jnp.where(st == ST_APPROACH, dna, dnb))
-  c2 = nxt(stage=new, u=u, z=z, vz=vz, down=down, done=new == ST_DONE,
-           grasped=c.grasped | ((st == ST_CARRY) & (sn.held >= 0)))
-  c2 = c2.replace(t=jnp.where(new != st, 0, c2.t))
-  return c2, ctrl, attach, jnp.maximum(sn.tip_slot, 0), release
-
-
-def _control_push(cfg: PrimitiveConfig, plan: Plan, c: Ctrl, sn: Sense):
-  """One control step of the push. Same outputs as control_pick_place (never attaches)."""
-  floor = jnp.float32(cfg.push_height)
-  ua, za, vza, dna, qa = _approach(cfg, plan, c, sn, floor)
-  down = (za <= floor + 1e-6) & (ua >= 1.0)
-  # P: push along the segment waypoints: trapezoidal speed along the straight line.
-  length = plan.blend1
-  left = jnp.maximum(length - c.u, 0.0)
-  v = jnp.minimum(c.v + cfg.push_accel * cfg.dt,
-                  jnp.minimum(cfg.push_speed, jnp.sqrt(2.0 * cfg.push_decel * left)))
-  v = jnp.maximum(v, 0.02)  # always progress
-  dist = jnp.minimum(c.u + v * cfg.dt, length)
-  up_ = jnp.where(length > 1e-6, dist / jnp.maximum(length, 1e-6), 1.0)
-  w = plan.seg.shape[0]
-  x = up_ * (w - 1)
-  i = jnp.clip(jnp.floor(x).astype(jnp.int32), 0, w - 2)
-  f = x - i
-  qp = (1 - f) * plan.seg[i] + f * plan.seg[i + 1]
-  # C: lift over the end point and settle.
-  z_ret = jnp.minimum(_max_top(sn, -1) + cfg.retreat, cfg.push_top_height)
-  zc, vzc = _track(cfg, c, jnp.maximum(z_ret, c.z), 1.0)
-  qc = _at_height(cfg, plan.col1, zc)
-  finished = (c.z >= z_ret - 1e-4) & (sn.speed < cfg.settle_speed) & (c.t >= 2)
-
-  st = c.stage
-  ctrl = jnp.where(st == ST_APPROACH, qa, jnp.where(st == ST_CARRY, qp, qc))
-  new = jnp.where(st == ST_APPROACH, jnp.where(down, ST_CARRY, st),
-                  jnp.where(st == ST_CARRY, jnp.where(up_ >= 1.0, ST_RETREAT, st),
-                            jnp.where(finished, ST_DONE, st)))
-  u = jnp.where(st == ST_APPROACH, jnp.where(down, 0.0, ua), jnp.where(st == ST_CARRY, dist, c.u))
-  z = jnp.where(st == ST_APPROACH, za, jnp.where(st == ST_CARRY, floor, zc))
-  vz = jnp.where(st == ST_APPROACH, jnp.where(touch, 0.0, vza), jnp.where(st == ST_CARRY, 0.0, vzc))
-  c2 = c.replace(stage=new, u=u, z=z, vz=vz, down=(st == ST_APPROACH) & dna & ~down,
-                 v=jnp.where(st == ST_CARRY, v, 0.0),
-                 done=new == ST_DONE,
-                 t=c.t + 1, steps=c.steps + 1)
-  c2 = c2.replace(t=jnp.where(new != st, 0, c2.t))
-  no = jnp.asarray(False)
-  return c2, ctrl, no, jnp.asarray(0, jnp.int32), no
-
-
-def _feed_forward(core):
-  def control(cfg, plan, c, sn):
-    c2, q, att, slot, rel = core(cfg, plan, c, sn)
-    lead = jnp.asarray(cfg.lead, q.dtype) if cfg.lead else jnp.zeros_like(q)
-    ctrl = q + lead * (q - c.q_ref) / cfg.dt
-    if cfg.accel_ff:  # position servo: kp (ctrl - q) must supply M qdd; a held object adds I J J^T
-      acc = (q - 2.0 * c.q_ref + c.q_ref2) / (cfg.dt * cfg.dt)
-      kff = jnp.asarray(cfg.accel_ff, q.dtype).reshape(6, 6)
-      jy = jnp.asarray(cfg.yaw_jac, q.dtype)
-      obj = jnp.where(sn.held >= 0, cfg.obj_inertia, 0.0) * jnp.outer(jy, jy) / jnp.asarray(
-          cfg.kp, q.dtype)[:, None]
-      ctrl = ctrl + jnp.clip((kff + obj) @ acc, -cfg.ff_clip, cfg.ff_clip)
-    return c2.replace(q_ref=q, q_ref2=c.q_ref), ctrl, att, slot, rel
-  control.__doc__ = core.__doc__
-  return control
-
-
-control_pick_place = _feed_forward(_control_pick_place)
-control_push = _feed_forward(_control_push)
-
-
 def init_ctrl(plan: Plan, q_start, tip_z, top_height) -> Ctrl:
   z = jnp.minimum(jnp.maximum(tip_z, 0.0), top_height)
   return Ctrl(stage=jnp.asarray(ST_APPROACH, jnp.int32), t=jnp.asarray(0, jnp.int32),
-              u=jnp.float32(0.0), v=jnp.float32(0.0), z=jnp.asarray(z, jnp.float32), vz=jnp.float32(0.0),
-              down=jnp.asarray(False), q_start=q_start, q_ref=q_start, q_ref2=q_start,
+              u=jnp.float32(0.0), v=jnp.float32(0.0), z=jnp.asarray(z, jnp.float32),
+              vz=jnp.float32(0.0), down=jnp.asarray(False), wait=jnp.asarray(0, jnp.int32),
+              q_start=q_start, q_ref=q_start, q_ref2=q_start,
               grasped=jnp.asarray(False), done=~plan.ok, failed=~plan.ok,
               steps=jnp.asarray(0, jnp.int32))

@@ -4,23 +4,27 @@
 vmapped step, early exit when every env is done), the one that works on MJX-Warp. Plans and
 controllers live in `vimajax.motion`.
 
-Each primitive is one bounded loop over physics steps. Before the loop it clips the
-action to the bounds (§1.5), solves the closed-form IK for a few joint *waypoints* (vertical
-columns over the pick / place points and the push segment) and afterwards only interpolates
-between them in joint space. Per step, a small controller reads a `Sense` of the state (contacts,
-heights) and picks the joint targets; the world integrates one physics step.
+Each primitive is one bounded loop over physics steps (`max_steps` 240; the pick-place takes
+130-190). Before the loop it clips the action to the bounds (§1.5, §9.4) and solves the
+closed-form IK for joint *waypoints* (vertical columns over the pick / place points, the push
+segment); afterwards it only interpolates between them in joint space. Per step a controller
+(`vimajax.motion`) reads a `Sense` of the state (contacts, heights, tip xy, object speeds) and
+sets the joint targets, with velocity and acceleration feed-forward (arm mass matrix / kp, plus
+the held object's 1 kg m^2 yaw inertia); the world integrates one physics step.
 
 Pick-place (stages):
-  A  approach + descend: blend from the current joints to the pick column while the tip descends
-     (the approach is capped at `top_height` 0.32 and descends as soon as it clears every object);
-     fast until `slow_zone` above the estimated top under the pick point, then slow, until the
-     suction tip touches anything; then attach (only a movable object is held).
-  B  lift, move, descend: the tip rises until the held object clears every other object, moves
-     across (column blend), descends (slow near the surface) until the held object touches
-     anything; release.
+  A  approach: joint blend to the pick column, the tip down to a hover height over the pick
+     point; once the tip is within 1 mm of it, down with braking towards the expected top until
+     the suction tip touches anything; attach (only a movable object is held). The cup is round,
+     so the pick keeps the tool's current yaw and the carry turns by wrap(yaw1 - yaw0).
+  B  lift 1 cm, blend to the place column at the hover height (clear of every object); once the
+     tip is over the place point and the held object has stopped swinging, down until it touches.
+  P  rest there until the object is still (spin, speed), release.
   C  retreat upwards while the objects settle (speed < 5e-3 m/s, §1.6); then done.
-Push: A as above over p0 - 2 cm d, down to 5 mm, blade yaw atan2(d); P a straight push at 5 mm to
-p1 - 5 cm d; C lift and settle.
+Vertical motion has bounded speed and acceleration (`_track`): a step in speed kicks the servos.
+Push: A as above over p0 - 2 cm d, down to 5 mm, blade yaw atan2(d); a straight push at 5 mm to
+p1 - 5 cm d with a trapezoidal speed that also slows to meet each object ahead at 0.15 m/s;
+C lift and settle.
 
 A failed primitive (unreachable waypoint, NaN action, NaN physics, step bound reached) sets
 `failed`; an env whose physics went non-finite is reset to its layout (arm at home).
@@ -33,15 +37,14 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from flax import struct
 
 from vimajax import ik
 from vimajax import kinematics as kin
 from vimajax import scene
-
+from vimajax.control import control_pick_place, control_push  # noqa: F401
 from vimajax.motion import (PICK, POS_HIGH, POS_LOW, PUSH, Ctrl, Plan, PrimitiveConfig,  # noqa: F401
-                            Sense, clip_action, control_pick_place, control_push, init_ctrl,
-                            plan_pick_place, plan_push)
-from flax import struct
+                            Sense, clip_action, init_ctrl, plan_pick_place, plan_push)
 
 
 @struct.dataclass
@@ -58,6 +61,12 @@ def _half_height(quat, size):
   w, x, y, z = quat[:, 0], quat[:, 1], quat[:, 2], quat[:, 3]
   r2 = jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)
   return 0.5 * jnp.sum(jnp.abs(r2) * size, -1)
+
+
+def _yaw(quat):
+  """Yaw of wxyz quaternions [S, 4] -> [S]."""
+  w, x, y, z = quat[:, 0], quat[:, 1], quat[:, 2], quat[:, 3]
+  return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
 def make_sense(pos, quat, size, active, contacts, held, tip, speed, spin, bad) -> Sense:
@@ -77,6 +86,7 @@ def make_sense(pos, quat, size, active, contacts, held, tip, speed, spin, bad) -
                held=jnp.asarray(held, jnp.int32), held_touch=held_touch, held_bottom=held_bottom,
                held_spin=jnp.where(held >= 0, spin[h], 0.0),
                xy=pos[:, :2], top=top, radius=0.5 * jnp.linalg.norm(size[:, :2], axis=-1),
+               half_xy=0.5 * size[:, :2], yaw=_yaw(quat),
                speed=speed, bad=bad)
 
 
@@ -163,7 +173,8 @@ def _merge(base, other, take):
   return base.replace(data=base.data.where(take, other.data),
                       layout=jax.tree_util.tree_map(pick, other.layout, base.layout),
                       hold_qpos=pick(other.hold_qpos, base.hold_qpos),
-                      held=pick(other.held, base.held), held_rel=pick(other.held_rel, base.held_rel),
+                      held=pick(other.held, base.held),
+                      held_rel=pick(other.held_rel, base.held_rel),
                       world_id=pick(other.world_id, base.world_id))
 
 
