@@ -157,6 +157,14 @@ def test_nan_physics_is_flagged_and_reset_without_spreading(pick_batch):
   assert not np.any(info.failed[:len(PICKS)])  # the others finished
 
 
+def test_batch_contacts_match_the_per_env_query(world, pick_batch):
+  _, out, _, _, _ = pick_batch
+  got = np.asarray(jax.jit(lambda s: P.batch_contacts(world, s))(out))
+  want = np.asarray(jax.jit(jax.vmap(world.contacts))(out))
+  assert want[:, 0, 2].sum() >= len(PICKS)  # objects resting on the ground
+  np.testing.assert_array_equal(got, want)
+
+
 def test_unknown_primitive_and_bad_action_name_the_choices(world):
   with pytest.raises(KeyError, match="pose0_position"):
     P.clip_action({"pose1_position": np.zeros(2)})

@@ -90,12 +90,14 @@ def make_sense(pos, quat, size, active, contacts, held, tip, speed, spin, bad) -
                speed=speed, bad=bad)
 
 
-def sense(world, state) -> Sense:
+def sense(world, state, contacts=None) -> Sense:
+  """Sense of one env; `contacts` [S + 2, S + 2]: a precomputed `world.contacts(state)`."""
+  contacts = world.contacts(state) if contacts is None else contacts
   pos, quat = world.object_poses(state)
   d = state.data
   bad = ~(jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel)))
   tip = world.tool_tip_pose(state)[0]
-  return make_sense(pos, quat, state.layout.size, state.layout.active, world.contacts(state),
+  return make_sense(pos, quat, state.layout.size, state.layout.active, contacts,
                     state.held, tip, world.max_object_speed(state),
                     jnp.linalg.norm(d.qvel[world.ix.slot_dof[:, 3:]], axis=-1), bad)
 
@@ -192,10 +194,30 @@ def _live(cfg, c):
   return ~c.done & (c.steps < cfg.max_steps)
 
 
-def _tick(world, cfg, kind, plan, st, c, freeze: bool):
+def batch_contacts(world, states):
+  """bool [N, S + 2, S + 2]: `world.contacts` of every env of a batch. On MJX-Warp, with one
+  scatter over the shared contact buffer: per env (vmap) each env would scan the whole buffer,
+  N x naconmax reads per step."""
+  if world.config.impl != "warp":
+    return jax.vmap(world.contacts)(states)
+  imp = states.data._impl
+  geom, dist, wid = imp.contact__geom, imp.contact__dist, imp.contact__worldid
+  n_env, n = states.world_id.shape[0], world.ix.num_slots + 2
+  live = jnp.arange(dist.shape[0]) < imp.nacon.reshape(-1)[0]
+  ent = world._geom_entity  # pylint: disable=protected-access  (0 ground, 1 tool, 2 + slot)
+  e1, e2 = ent[geom[:, 0]], ent[geom[:, 1]]
+  on = live & (dist < world.config.touch_dist) & (e1 >= 0) & (e2 >= 0)
+  row = jnp.where(on, wid, n_env)  # dropped when off
+  e1, e2 = jnp.where(on, e1, 0), jnp.where(on, e2, 0)
+  mat = jnp.zeros((n_env, n, n), bool)
+  mat = mat.at[row, e1, e2].max(on, mode="drop").at[row, e2, e1].max(on, mode="drop")
+  return mat[jnp.clip(states.world_id, 0, n_env - 1)]
+
+
+def _tick(world, cfg, kind, plan, st, c, freeze: bool, contacts=None):
   """One control + physics step of one env. With `freeze`, an env already done is left as is."""
   _, control = KINDS[kind]
-  sn = sense(world, st)
+  sn = sense(world, st, contacts)
   c2, ctrl, att, slot, rel = control(cfg, plan, c, sn)
   st2 = world.step(_suction(world, st, att, slot, rel), ctrl)
   c2 = c2.replace(done=c2.done | sn.bad, failed=c2.failed | sn.bad)
@@ -249,9 +271,9 @@ def batch_run(world, states, actions: dict, kind: str = "pick_place",
     raise ValueError(f"unknown primitive {kind!r}; valid: {', '.join(KINDS)}")
   cfg = with_model(cfg, world.m, world.ix.arm_dof)
   plan, c0 = jax.vmap(lambda s, a: _start(world, cfg, kind, s, a))(states, actions)
-  tick = jax.vmap(lambda p, s, c: _tick(world, cfg, kind, p, s, c, freeze=True))
-  st, c = jax.lax.while_loop(lambda x: jnp.any(_live(cfg, x[1])), lambda x: tick(plan, *x),
-                             (states, c0))
+  tick = jax.vmap(lambda p, s, c, m: _tick(world, cfg, kind, p, s, c, True, m))
+  st, c = jax.lax.while_loop(lambda x: jnp.any(_live(cfg, x[1])),
+                             lambda x: tick(plan, *x, batch_contacts(world, x[0])), (states, c0))
   return jax.vmap(lambda p, s0, s, cc: _finish(world, cfg, p, s0, s, cc))(plan, states, st, c)
 
 
