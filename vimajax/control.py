@@ -133,6 +133,14 @@ def _touch_speed(cfg, plan, dist, sn):
   return jnp.min(jnp.where(ahead, v, jnp.inf), initial=jnp.inf)
 
 
+def _seg_at(plan, f):
+  """Joint interpolation of the push waypoints at fraction f (0..1) of the segment. -> [6]."""
+  w = plan.seg.shape[0]
+  x = f * (w - 1)
+  i = jnp.clip(jnp.floor(x).astype(jnp.int32), 0, w - 2)
+  return (1 - (x - i)) * plan.seg[i] + (x - i) * plan.seg[i + 1]
+
+
 def _control_push(cfg: PrimitiveConfig, plan: Plan, c: Ctrl, sn: Sense):
   """One control step of the push. Same outputs as control_pick_place (never attaches)."""
   floor = jnp.float32(cfg.push_height)
@@ -147,15 +155,14 @@ def _control_push(cfg: PrimitiveConfig, plan: Plan, c: Ctrl, sn: Sense):
   v = jnp.maximum(v, 0.02)  # always progress
   dist = jnp.minimum(c.u + v * cfg.dt, length)
   up_ = jnp.where(length > 1e-6, dist / jnp.maximum(length, 1e-6), 1.0)
-  w = plan.seg.shape[0]
-  x = up_ * (w - 1)
-  i = jnp.clip(jnp.floor(x).astype(jnp.int32), 0, w - 2)
-  f = x - i
-  qp = (1 - f) * plan.seg[i] + f * plan.seg[i + 1]
-  # C: lift over the end point and settle.
+  qp = _seg_at(plan, up_)
+  # C: back off from the pushed objects while lifting over the end point (a blade lifted while
+  # pressed against an object drags it up), then settle.
   z_ret = jnp.minimum(_max_top(sn, -1) + cfg.retreat, cfg.push_top_height)
   zc, vzc = _track(cfg, c, jnp.maximum(z_ret, c.z), 1.0)
-  qc = _at_height(cfg, plan.col1, zc)
+  back = _seg_at(plan, jnp.maximum(length - cfg.push_backoff, 0.0) / jnp.maximum(length, 1e-6))
+  qc = _at_height(cfg, plan.col1, zc) + (back - plan.seg[-1]) * _minjerk(
+      (c.t + 1.0) / cfg.backoff_steps)
   finished = (c.z >= z_ret - 1e-4) & (sn.speed < cfg.settle_speed) & (c.t >= 2)
 
   st = c.stage

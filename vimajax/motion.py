@@ -42,11 +42,13 @@ class PrimitiveConfig:
   retreat: float = 0.03  # m above the highest object where the retreat ends
   joint_speed: tuple = (9.0, 9.0, 9.0, 15.0, 15.0, 24.0)  # rad/s caps for the column blends
   min_blend_steps: int = 20
-  push_speed: float = 0.6  # m/s, cruise speed of the push
+  push_speed: float = 0.9  # m/s, cruise speed of the push
   push_accel: float = 6.0  # m/s^2 speeding up behind the objects
   push_decel: float = 4.0  # m/s^2 slowing down: below friction (~g) so objects stop with it
   push_touch_speed: float = 0.15  # m/s: blade speed when it meets an object
-  push_brake: float = 3.0  # m/s^2: braking towards the next object ahead
+  push_brake: float = 6.0  # m/s^2: braking towards the next object ahead
+  push_backoff: float = 0.006  # m the blade backs off along -d while it lifts at the end
+  backoff_steps: int = 6
   touch_gap: float = 0.004  # m: an object nearer than this to the blade counts as being pushed
   blade_half_width: float = 0.025
   blade_half_thickness: float = 0.0025

@@ -170,7 +170,7 @@ class World:
     matid = self._geom_matid0
     matid = matid.at[vg].set(jnp.where(vbox_on, mat_t[:, None], -1))
     matid = matid.at[mg].set(jnp.where(mesh_on, mat_t[:, None], -1))
-    mass = self._body_mass0.at[ix.slot_body].set(t["mass"][ot])
+    mass = self._body_mass0.at[ix.slot_body].set(jnp.maximum(t["mass"][ot], 0.1))  # >= 0.1 kg: see scene._add_slot
     eq = self._eq_data0
     if ix.has_arm and held_rel is not None:  # weld: anchor1 0, anchor2 = slot pos in suction frame
       row = jnp.concatenate([jnp.zeros(3), held_rel[:3], held_rel[3:], jnp.ones(1)])
