@@ -111,7 +111,10 @@ def _assets():
 def _add_slot(spec, i, nvar, mesh_names, park):
   body = spec.worldbody.add_body(name=f"obj{i}", pos=[10.0 + i, 10.0, 1.0])
   body.add_freejoint(name=f"obj{i}_joint")
-  # Inertia is a diagonal 1 kg m^2 for every object, as VIMA-Bench's URDFs (spec 3.3).
+  # Inertia is a diagonal 1 kg m^2 for every object, as VIMA-Bench's URDFs (spec 3.3). Mass:
+  # deviation from the spec's per-type masses (down to 1 g): World.env_fields floors it at 0.1 kg;
+  # a 1 g body was kicked off the spatula's line in MJX pushes (issue 3). VIMA's success rules
+  # do not depend on mass.
   body.mass, body.inertia, body.explicitinertial = 0.1, [1.0, 1.0, 1.0], True
   body.ipos, body.iquat = [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]  # MjSpec default is not 0
   names = []
