@@ -219,16 +219,16 @@ def test_push_moves_a_small_block_along_the_segment(push_batch):
       assert _push_ok(info, pos, i), i
 
 
-@pytest.mark.xfail(strict=True, reason="known: pushed obliquely to the world axes (16, 45 deg), "
-                   "the 1 g small block is kicked ahead of the blade (~2x its speed, hopping), "
-                   "off the line or again and again until the push times out")
+@pytest.mark.xfail(strict=True, reason="known: the scene's pyramidal friction cones (mjcf/scene.xml) "
+                   "are anisotropic: sliding at 16 deg to the world axes the ground friction pulls "
+                   "the block sideways (~3 cm over 30 cm). With cone='elliptic' all pushes pass.")
 def test_push_oblique(push_batch):
   info, pos = push_batch
   assert all(_push_ok(info, pos, i) for i in range(N) if i % len(PUSHES) in OBLIQUE)
 
 
-@pytest.mark.xfail(strict=True, reason="known: pushes of 20-30 cm take 170-230 steps (the 1 g "
-                   "block is kicked ahead and the retreat waits for it to settle)")
+@pytest.mark.xfail(strict=True, reason="known: pushes of 20-32 cm take 158-224 steps (approach "
+                   "~40, braking to meet the block, decel below friction so it stops with the blade)")
 def test_push_within_the_step_budget(push_batch):
   info, _ = push_batch
   assert np.all(info.steps <= 200), info.steps

@@ -28,12 +28,13 @@ def _track(cfg, c, target, h_contact):
   return z, (z - c.z) / dt
 
 
-def _aligned(cfg, c, u, tip_xy, xy, still=True):
+def _aligned(cfg, c, u, tip_xy, xy, still=True, push=False):
   """The blend is done and the tip is within `align_tol` of xy (and `still`): the final descent
   may start (a contact made on the way in would grasp, or push, off-centre). After `hover_wait`
-  steps of waiting it starts anyway."""
-  near = (jnp.linalg.norm(tip_xy - xy) < cfg.align_tol) & still
-  return (u >= 1.0) & (near | (c.wait >= cfg.hover_wait))
+  steps of waiting it starts anyway. The blade (`push`) starts behind the objects: looser."""
+  tol, wait = (cfg.push_align_tol, cfg.push_hover_wait) if push else (cfg.align_tol, cfg.hover_wait)
+  near = (jnp.linalg.norm(tip_xy - xy) < tol) & still
+  return (u >= 1.0) & (near | (c.wait >= wait))
 
 
 def _approach(cfg, plan, c, sn, floor, brake: bool = True):
@@ -43,7 +44,7 @@ def _approach(cfg, plan, c, sn, floor, brake: bool = True):
   top0 = _top_at(sn, plan.xy0, -1)
   clear = _max_top(sn, -1) + cfg.clearance
   hover = jnp.maximum(top0 + cfg.slow_zone + cfg.hover, clear)
-  down = c.down | _aligned(cfg, c, u, sn.tip_xy, plan.xy0)
+  down = c.down | _aligned(cfg, c, u, sn.tip_xy, plan.xy0, push=not brake)
   target = jnp.where(down, floor, jnp.maximum(hover, floor))
   # The suction tip brakes for the contact it seeks; the blade stops at its push height.
   z, vz = _track(cfg, c, target, c.z - top0 if brake else 1.0)

@@ -36,6 +36,8 @@ class PrimitiveConfig:
   hover: float = 0.015  # m above the slow zone where the tip waits until it is over its target
   align_tol: float = 0.001  # m: tip within this of the target xy before the final descent
   hover_wait: int = 16  # steps: ... or after waiting this long at the hover height
+  push_align_tol: float = 0.004  # m: the same for the blade (it starts 2 cm behind the objects)
+  push_hover_wait: int = 6
   clearance: float = 0.03  # m kept between the carried bottom and every object top
   lift_clear: float = 0.01  # m the held object rises before the move across starts
   swing_speed: float = 0.03  # m/s: the held object swings slower than this before the descent
