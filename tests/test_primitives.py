@@ -6,12 +6,14 @@ compiles in ~15 s (MJX-JAX takes minutes: its variant is marked slow). One batch
 (module fixtures); a small world (3 object slots).
 """
 import jax
+import mujoco
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from vimajax import layout as L
 from vimajax import primitives as P
+from vimajax import scene
 from vimajax import world as W
 from vimajax.assets import encyclopedia as E
 
@@ -185,6 +187,7 @@ PUSHES = [
     ((0.3984, 0.2887), -0.2857, (0.36, 0.3), (0.7, 0.2)),  # oblique
 ]
 OBLIQUE = (3, 4)  # PUSHES indices not along a world axis
+_PYRAMIDAL = scene.build(NUM_SLOTS)[0].opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
 
 
 @pytest.fixture(scope="module")
@@ -219,7 +222,7 @@ def test_push_moves_a_small_block_along_the_segment(push_batch):
       assert _push_ok(info, pos, i), i
 
 
-@pytest.mark.xfail(strict=True, reason="known: the scene's pyramidal friction cones (mjcf/scene.xml) "
+@pytest.mark.xfail(_PYRAMIDAL, strict=True, reason="known: the scene's pyramidal friction cones (mjcf/scene.xml) "
                    "are anisotropic: sliding at 16 deg to the world axes the ground friction pulls "
                    "the block sideways (~3 cm over 30 cm). With cone='elliptic' all pushes pass.")
 def test_push_oblique(push_batch):
