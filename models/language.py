@@ -161,6 +161,17 @@ def load_language_model(name: str, path: str | Path | None = None, dtype=jnp.flo
     required for "t5" (a folder with config.json, model.safetensors, tokenizer.json). `dtype` is the
     computation dtype (params stay float32; softmax and norm statistics run in float32).
     """
+    spec, path = _spec_and_path(name, path)
+    tokenizer_file = path / "tokenizer.json"
+    if not tokenizer_file.is_file():
+        raise FileNotFoundError(f"{tokenizer_file} not found (a `tokenizers` tokenizer.json is required)")
+    module, params = spec.load(path, dtype)
+    tok = PromptTokenizer(tokenizer_file, spec.end_token, spec.begin_token, spec.pad_token)
+    return module, params, tok
+
+
+def _spec_and_path(name: str, path: str | Path | None):
+    """The registry entry of `name` and its weight folder (the entry's default when None)."""
     if name not in LANGUAGE_MODELS:
         raise ValueError(f"unknown language model {name!r}; valid: {list(ALL_LANGUAGE_MODELS)}")
     spec = LANGUAGE_MODELS[name]
@@ -168,13 +179,7 @@ def load_language_model(name: str, path: str | Path | None = None, dtype=jnp.flo
         if spec.default_path is None:
             raise ValueError(f"language model {name!r} needs path= a local Hugging-Face folder")
         path = spec.default_path()
-    path = Path(path)
-    tokenizer_file = path / "tokenizer.json"
-    if not tokenizer_file.is_file():
-        raise FileNotFoundError(f"{tokenizer_file} not found (a `tokenizers` tokenizer.json is required)")
-    module, params = spec.load(path, dtype)
-    tok = PromptTokenizer(tokenizer_file, spec.end_token, spec.begin_token, spec.pad_token)
-    return module, params, tok
+    return spec, Path(path)
 
 
 def language_model_module(name: str, path: str | Path | None = None, dtype=jnp.float32):
@@ -184,14 +189,8 @@ def language_model_module(name: str, path: str | Path | None = None, dtype=jnp.f
     from models.bert import BertConfig, BertEncoder
     from models.t5 import T5Config, T5Encoder
 
-    if name not in LANGUAGE_MODELS:
-        raise ValueError(f"unknown language model {name!r}; valid: {list(ALL_LANGUAGE_MODELS)}")
-    spec = LANGUAGE_MODELS[name]
-    if path is None:
-        if spec.default_path is None:
-            raise ValueError(f"language model {name!r} needs path= a local Hugging-Face folder")
-        path = spec.default_path()
-    config_file = Path(path) / "config.json"
+    spec, path = _spec_and_path(name, path)
+    config_file = path / "config.json"
     if not config_file.is_file():
         raise FileNotFoundError(f"{config_file} not found")
     if name == "t5":
