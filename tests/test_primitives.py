@@ -162,7 +162,10 @@ def test_nan_physics_is_flagged_and_reset_without_spreading(pick_batch):
 def test_batch_contacts_match_the_per_env_query(world, pick_batch):
   _, out, _, _, _ = pick_batch
   got = np.asarray(jax.jit(lambda s: P.batch_contacts(world, s))(out))
-  want = np.asarray(jax.jit(jax.vmap(world.contacts))(out))
+  one = jax.jit(world.contacts)  # per env, outside vmap
+  want = np.stack([np.asarray(one(jax.tree.map(lambda x, i=i: x[i] if np.ndim(x) and
+                                               x.shape[0] == len(got) else x, out)))
+                   for i in range(len(got))])
   assert want[:, 0, 2].sum() >= len(PICKS)  # objects resting on the ground
   np.testing.assert_array_equal(got, want)
 

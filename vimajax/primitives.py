@@ -195,23 +195,10 @@ def _live(cfg, c):
 
 
 def batch_contacts(world, states):
-  """bool [N, S + 2, S + 2]: `world.contacts` of every env of a batch. On MJX-Warp, with one
-  scatter over the shared contact buffer: per env (vmap) each env would scan the whole buffer,
-  N x naconmax reads per step."""
-  if world.config.impl != "warp":
-    return jax.vmap(world.contacts)(states)
-  imp = states.data._impl
-  geom, dist, wid = imp.contact__geom, imp.contact__dist, imp.contact__worldid
-  n_env, n = states.world_id.shape[0], world.ix.num_slots + 2
-  live = jnp.arange(dist.shape[0]) < imp.nacon.reshape(-1)[0]
-  ent = world._geom_entity  # pylint: disable=protected-access  (0 ground, 1 tool, 2 + slot)
-  e1, e2 = ent[geom[:, 0]], ent[geom[:, 1]]
-  on = live & (dist < world.config.touch_dist) & (e1 >= 0) & (e2 >= 0)
-  row = jnp.where(on, wid, n_env)  # dropped when off
-  e1, e2 = jnp.where(on, e1, 0), jnp.where(on, e2, 0)
-  mat = jnp.zeros((n_env, n, n), bool)
-  mat = mat.at[row, e1, e2].max(on, mode="drop").at[row, e2, e1].max(on, mode="drop")
-  return mat[jnp.clip(states.world_id, 0, n_env - 1)]
+  """bool [N, S + 2, S + 2]: `world.contacts` of every env of a batch. On MJX-Warp the world builds
+  the matrices of all worlds in one pass over the shared contact buffer (vmap leaves it
+  unbatched), so this costs one scatter per step, not N scans of the buffer."""
+  return jax.vmap(world.contacts)(states)
 
 
 def _tick(world, cfg, kind, plan, st, c, freeze: bool, contacts=None):
