@@ -22,60 +22,19 @@ import os
 import sys
 import tempfile
 import time
-from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import jax
-import jax.numpy as jnp
-import numpy as np
 
 from benchmarks import results
+from train.random_run import write_random_run
 
 if not jax.config.jax_compilation_cache_dir:
   jax.config.update("jax_compilation_cache_dir",
                     os.path.join(os.path.dirname(os.path.dirname(__file__)), ".jax_cache"))
 
 PARTS = ("oracle", "agent")
-TINY = dict(embed_dim=32, n_layers=1, xattn_heads=2, sattn_heads=2, vit_width=32, vit_layers=1,
-            vit_heads=2, vit_output_dim=32, bbox_hidden=32, action_hidden=32, head_hidden=32,
-            max_prompt_len=64, dtype="float32")  # CPU smoke only (tests/test_eval.py's tiny model)
-
-
-def write_random_run(run_dir, size: str = "20M", tiny: bool = False, seed: int = 0) -> Path:
-  """A run directory (config.json + checkpoints/latest) of a randomly initialised VIMA `size`."""
-  import models
-  from train import checkpoints, train_lib
-  from train.configs import base
-  from vimajax.policy import images_like
-  run = Path(run_dir)
-  run.mkdir(parents=True, exist_ok=True)
-  c = base.make_config("vima", size)
-  if tiny:
-    c.lm.tiny = True
-    for k, v in TINY.items():
-      c.model[k] = v
-  else:
-    c.lm.random_init = True
-  (run / "config.json").write_text(c.to_json(indent=2))
-  _, model, _ = train_lib.build_model(c)
-  n, L = c.prompt_slots, c.max_prompt_items
-  z = lambda s, d=jnp.int32: jnp.zeros(s, d)
-  ex = models.Batch(
-      prompt=models.Prompt(z((1, L)), z((1, L)), z((1, L)), models.Images(
-          z((1, 2, 2, n, 3, 32, 32), jnp.uint8), z((1, 2, 2, n, 4)), z((1, 2, 2, n), bool))),
-      obs=jax.tree.map(lambda x: x[None, None], images_like(c.obs_slots, True, False)),
-      ee=z((1, 1)), actions=z((1, 1, 12)), step_mask=jnp.ones((1, 1), bool))
-  shapes = jax.eval_shape(lambda: model.init({"params": jax.random.PRNGKey(0),
-                                              "dropout": jax.random.PRNGKey(1)}, ex)["params"])
-  rng = np.random.default_rng(seed)
-  params = jax.tree.map(lambda s: jnp.asarray(0.02 * rng.standard_normal(s.shape), s.dtype), shapes)
-  n_params = sum(int(np.prod(s.shape)) for s in jax.tree.leaves(shapes))
-  ck = checkpoints.Checkpointer(run, keep_best=False, use_async=False)
-  ck.save_latest(0, {"step": jnp.asarray(0), "params": params})
-  ck.wait()
-  (run / "random_init.json").write_text(json.dumps(dict(size=size, tiny=tiny, params=n_params)))
-  return run
 
 
 def main(argv=None) -> int:
@@ -111,7 +70,7 @@ def main(argv=None) -> int:
     if part == "oracle":
       s = protocol.evaluate(a.levels, "oracle", **kw)
     else:
-      run = write_random_run(os.path.join(out_root, "agent-run"), a.size, a.tiny)
+      run, _ = write_random_run(os.path.join(out_root, "agent-run"), a.size, a.tiny)
       name = f"vima-{a.size}" + ("-tiny" if a.tiny else "")
       s = protocol.evaluate(a.levels, checkpoint=str(run), **kw)
     wall = time.time() - t0

@@ -176,35 +176,11 @@ def test_tiny_oracle_protocol_run(tmp_path):
 
 def test_load_checkpoint_roundtrip(tmp_path):
   """A train.bc-style workdir (config.json + orbax checkpoints/latest) loads into model + params."""
-  import jax.numpy as jnp
-  import models
-  from train import checkpoints, train_lib
   from train.configs import base
-  from vimajax.policy import images_like
-  c = base.make_config("vima", "2M")
-  c.lm.tiny = True
-  for k, v in dict(embed_dim=32, n_layers=1, xattn_heads=2, sattn_heads=2, vit_width=32,
-                   vit_layers=1, vit_heads=2, vit_output_dim=32, bbox_hidden=32, action_hidden=32,
-                   head_hidden=32, max_prompt_len=64, dtype="float32").items():
-    c.model[k] = v
-  (tmp_path / "config.json").write_text(c.to_json(indent=2))
-  _, model, _ = train_lib.build_model(c)
-  n, L = c.prompt_slots, c.max_prompt_items
-  z = lambda s, d=jnp.int32: jnp.zeros(s, d)
-  ex = models.Batch(
-      prompt=models.Prompt(z((1, L)), z((1, L)), z((1, L)), models.Images(
-          z((1, 2, 2, n, 3, 32, 32), jnp.uint8), z((1, 2, 2, n, 4)), z((1, 2, 2, n), bool))),
-      obs=jax.tree.map(lambda x: x[None, None], images_like(c.obs_slots, True, False)),
-      ee=z((1, 1)), actions=z((1, 1, 12)), step_mask=jnp.ones((1, 1), bool))
-  shapes = jax.eval_shape(lambda: model.init({"params": jax.random.PRNGKey(0),
-                                              "dropout": jax.random.PRNGKey(1)}, ex)["params"])
-  rng = np.random.default_rng(0)
-  params = jax.tree.map(lambda s: jnp.asarray(rng.standard_normal(s.shape), s.dtype), shapes)
-  ck = checkpoints.Checkpointer(tmp_path, keep_best=False, use_async=False)
-  ck.save_latest(7, {"step": jnp.asarray(7), "params": params})
-  ck.wait()
+  from train.random_run import write_random_run
+  _, params = write_random_run(tmp_path, "2M", tiny=True, step=7, scale=1.0)
   ag = protocol.load_checkpoint(tmp_path)
-  assert (ag["method"], ag["size"], ag["spec"].obs_slots) == ("vima", "2M", c.obs_slots)
+  assert (ag["method"], ag["size"], ag["spec"].obs_slots) == ("vima", "2M", base.make_config("vima", "2M").obs_slots)
   assert all(jax.tree.leaves(jax.tree.map(lambda a, b: bool((np.asarray(a) == np.asarray(b)).all()),
                                           ag["params"], params)))
   with pytest.raises(protocol.ProtocolError, match="config.json"):

@@ -18,6 +18,7 @@ jax.config.update("jax_cpu_enable_async_dispatch", False)
 from train import input_pipeline as ip
 from train import optim
 from train.configs import base, small
+import tiny_train  # tests/tiny_train.py
 
 TASKS = "visual_manipulation,rotate,novel_noun,scene_understanding"  # <= 3 steps: one t bucket
 
@@ -32,15 +33,8 @@ def dataset(tmp_path_factory):
 
 
 def tiny_config(dataset, **kw):
-  values = {
-      "lm.tiny": True, "model.vit_width": 32, "model.vit_layers": 1, "model.vit_heads": 2,
-      "model.vit_output_dim": 32, "model.bbox_hidden": 32, "model.dtype": "float32",
-      "model.max_prompt_len": 128, "max_prompt_items": 48, "t_buckets": (4,), "batch_size": 4,
-      "num_workers": 0, "num_threads": 2, "prefetch": 2, "dataset": dataset,
-      "val_dataset": dataset, "progress": False, "lr": 1e-3, "warmup_steps": 10,
-      "cosine_steps": 1000, "log_every": 10, "eval_every": 10_000, "checkpoint_every": 10_000}
-  values.update(kw)
-  return base.override(small.get_config(), values)
+  defaults = dict(val_dataset=dataset, warmup_steps=10, cosine_steps=1000, log_every=10)
+  return tiny_train.tiny_config(dataset, **{**defaults, **kw})
 
 
 # ----------------------------------------------------------------------------- configs

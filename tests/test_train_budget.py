@@ -12,7 +12,7 @@ import pytest
 # Before the CPU client starts: synchronous dispatch (see train_lib on the jaxlib 0.10 CPU hang).
 jax.config.update("jax_cpu_enable_async_dispatch", False)
 
-from train.configs import base, small  # noqa: E402
+import tiny_train  # noqa: E402  (tests/tiny_train.py)
 
 pytestmark = pytest.mark.timeout(900)
 TASKS = "visual_manipulation,rotate"
@@ -35,15 +35,8 @@ def interrupted(tmp_path_factory):
 
 
 def tiny_config(dataset, **kw):
-  values = {
-      "lm.tiny": True, "model.vit_width": 32, "model.vit_layers": 1, "model.vit_heads": 2,
-      "model.vit_output_dim": 32, "model.bbox_hidden": 32, "model.dtype": "float32",
-      "model.max_prompt_len": 128, "max_prompt_items": 48, "t_buckets": (4,), "batch_size": 4,
-      "num_workers": 0, "num_threads": 2, "prefetch": 2, "dataset": dataset,
-      "val_fraction": 0.25, "progress": False, "lr": 1e-3, "warmup_steps": 2,
-      "cosine_steps": 100, "log_every": 1, "eval_every": 10_000, "checkpoint_every": 10_000}
-  values.update(kw)
-  return base.override(small.get_config(), values)
+  defaults = dict(val_fraction=0.25, warmup_steps=2, cosine_steps=100, log_every=1)
+  return tiny_train.tiny_config(dataset, **{**defaults, **kw})
 
 
 def test_incomplete_dataset_needs_the_flag(interrupted, tmp_path):
