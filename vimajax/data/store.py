@@ -155,7 +155,7 @@ def content_checksum(arrays: dict[str, np.ndarray]) -> str:
   for name in sorted(arrays):
     a = np.ascontiguousarray(arrays[name])
     h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
-    h.update(a.tobytes())
+    h.update(memoryview(a.reshape(-1).view(np.uint8)))  # the same bytes as tobytes(), no copy
   return h.hexdigest()
 
 
@@ -182,8 +182,12 @@ def write_shard(root: Path, index: int, arrays: dict[str, np.ndarray]) -> dict:
       kw = dict(chunks=(1,) + a.shape[1:], shards=a.shape)
     else:
       kw = dict(chunks=a.shape)
+    # write_empty_chunks: zarr's default check of every chunk against the fill value cost ~8x the
+    # compression itself (1.5 s vs 0.2 s for a 107 MB rgb field, dev CPU); an all-zero chunk
+    # compresses to a few bytes anyway
     made.append((group.create_array(field, shape=a.shape, dtype=a.dtype,
-                                    compressors=_compressor(a.dtype), **kw), a))
+                                    compressors=_compressor(a.dtype),
+                                    config={"write_empty_chunks": True}, **kw), a))
 
   async def write_all():  # all arrays concurrently: zarr's per-call overhead dominates otherwise
     await asyncio.gather(*[z._async_array.setitem(slice(None), a) for z, a in made])
