@@ -205,19 +205,26 @@ class PhysicsExecutor:
     return self.world.object_poses(es)
 
   def execute(self, es, episodes, actions, live, states, check):
+    return self.execute_info(es, episodes, actions, live, states, check)[:2]
+
+  def execute_info(self, es, episodes, actions, live, states, check):
+    """`execute` that also returns failed bool [B]: the primitive of a live env failed
+    (unreachable waypoint, NaN action or physics, step bound; `vimajax.env` reports it)."""
     from vimajax import primitives as prim
     cfg = self.primitive_config or prim.PrimitiveConfig()
     ee = episodes.layout.ee
+    failed = jnp.zeros(live.shape, bool)
     for kind, which in (("pick_place", SUCTION), ("push", SPATULA)):
       if which not in self.ees:
         continue
       on = live & (ee == which)
       a = {k: jnp.where(on.reshape(-1, 1), getattr(actions, k), jnp.nan)
            for k in ("pose0_position", "pose0_rotation", "pose1_position", "pose1_rotation")}
-      es = prim.batch_run(self.world, es, a, kind, cfg)[0]
+      es, info = prim.batch_run(self.world, es, a, kind, cfg)
+      failed = failed | (on & info.failed)
     pos, quat = jax.vmap(self.world.object_poses)(es)
     st2 = jax.vmap(check)(episodes, states, pos, quat)
-    return es, _where(live, st2, states)
+    return es, _where(live, st2, states), failed
 
 
 # ------------------------------------------------------------------------------ the rollout
