@@ -1,10 +1,12 @@
 """The compiled programs behind `vimajax.env`: batched reset / step / oracle of one task set.
 
 The task functions (`vimajax.tasks`, dispatched by a `vimajax.rollout.TaskSet`) and the executor
-are pure functions on ONE env, batched by the single `jax.vmap` of `Programs` and compiled once per
-(tasks, configs, executor, backend); `programs` caches them, so every env made for a task set
-shares them. Executors: "physics" (`vimajax.primitives` in the MJX world; a failed primitive is
-reported as a timeout) or "kinematic" (`vimajax.tasks.kinematic.execute`, idealised, no physics).
+are pure functions on ONE env, batched by the vmaps of `Programs` (the physics executor alone
+takes the batch: see `Programs`) and compiled once per (tasks, configs, executor, backend);
+`programs` caches them, so every env made for a task set shares them. Executors: "physics"
+(`vimajax.rollout.PhysicsExecutor`: `vimajax.primitives.batch_run` in the MJX world, JAX or Warp;
+a failed primitive is reported as a timeout) or "kinematic" (`vimajax.tasks.kinematic.execute`,
+idealised, no physics).
 """
 from __future__ import annotations
 
@@ -76,7 +78,17 @@ class Programs:
   """The jitted batched reset / step / oracle of one task set, shared by every env made for it.
 
   Exec state per env: `vimajax.world.WorldState` (physics) or (obj_pos [S, 3], obj_quat [S, 4])
-  (kinematic); `qpos` [nq] of the world is returned for rendering either way."""
+  (kinematic); `qpos` [nq] of the world is returned for rendering either way.
+
+  Reset and oracle are one vmap of per-env functions. The step is written at batch level, as
+  MJX-Warp needs (its contact buffer is shared by all worlds, so a per-env while_loop / cond over
+  physics cannot run under vmap): the executor sees the batch, the task's evaluation after it is
+  vmapped per env. Physics: `vimajax.rollout.PhysicsExecutor` (the eval rollout's executor:
+  `primitives.batch_run` pick-place, then push; an env takes part in the primitive of its end
+  effector only, the others, and envs stepped with no action, get a NaN action and stand still),
+  the same program on both backends. Kinematic: the per-env `vimajax.tasks.kinematic.execute`,
+  vmapped.
+  """
 
   def __init__(self, names, cfgs, executor, backend, num_envs):
     from vimajax import rollout as ro
@@ -89,13 +101,14 @@ class Programs:
     self._renderer = None
     ts, w = self.taskset, self.world
     # one end effector in the set: its executor only (a traced choice would run and compile both)
-    ees = {t.ee for t in ts.tasks}
-    ee = ees.pop() if len(ees) == 1 else None
+    ees = tuple(sorted({int(t.ee) for t in ts.tasks}))
+    ee = ees[0] if len(ees) == 1 else None
     if executor == "physics":
       from vimajax import primitives as prim
       pcfg = prim.PrimitiveConfig()
       if hasattr(prim, "with_model"):  # model-derived gains: host work, outside any trace
         pcfg = prim.with_model(pcfg, w.m, w.ix.arm_dof)
+      physics = ro.PhysicsExecutor(w, pcfg, ees)
 
     def poses(es):
       return w.object_poses(es) if executor == "physics" else es
@@ -116,46 +129,49 @@ class Programs:
       st, _, _ = ts.evaluate(ep, st, *poses(es), include)  # §9.3 the action-less step
       return ep, es, st, qpos(ep, es)
 
-    def execute(es, ep, a, st):
+    def kinematic_one(es, ep, a, st):
       check = lambda s, p, q: ts.constraint_check(ep, s, p, q)
-      if executor == "kinematic":
-        pos, quat, st2 = kinematic.execute(ep, st, *es, a, check, ee=ee)
-        return (pos, quat), st2, jnp.asarray(False)
-      ad = {k: getattr(a, k) for k in ("pose0_position", "pose0_rotation", "pose1_position",
-                                       "pose1_rotation")}
-      push = lambda s: prim.push(w, s, ad, pcfg)
-      pick = lambda s: prim.pick_place(w, s, ad, pcfg)
-      if ee is None:
-        es2, info = jax.lax.cond(ep.layout.ee == L.SPATULA, push, pick, es)
-      else:
-        es2, info = (push if ee == L.SPATULA else pick)(es)
-      return es2, check(st, *w.object_poses(es2)), info.failed
+      pos, quat, st2 = kinematic.execute(ep, st, *es, a, check, ee=ee)
+      return (pos, quat), st2
+
+    def execute(es, ep, a, live, st):
+      """BATCH [B]: -> (exec state, task state, primitive failed bool [B]); ~live envs stand
+      still."""
+      if executor == "physics":
+        return physics.execute_info(es, ep, a, live, st, ts.constraint_check)
+      es2, st2 = jax.vmap(kinematic_one)(es, ep, a, st)
+      return ro._where(live, es2, es), ro._where(live, st2, st), jnp.zeros(live.shape, bool)
+
+    def finish(ep, st2, es2, timeout, include):
+      """ONE env after the executor: evaluate (a failed primitive leaves the task state)."""
+      st3, s, f = ts.evaluate(ep, st2, *poses(es2), include)
+      st3 = jax.tree.map(lambda x, y: jnp.where(timeout, x, y), st2, st3)
+      return st3, s, f, qpos(ep, es2)
 
     def step(es, ep, st, a, moved, include):
-      es2, st2, timeout = execute(es, ep, a, st)
-      es2 = jax.tree.map(lambda x, y: jnp.where(moved, x, y), es2, es)
-      st2 = jax.tree.map(lambda x, y: jnp.where(moved, x, y), st2, st)
-      st3, s, f = ts.evaluate(ep, st2, *poses(es2), include)
-      st3 = jax.tree.map(lambda x, y: jnp.where(timeout, x, y), st2, st3)  # timeout: no update
-      return es2, st3, s, f, timeout & moved, qpos(ep, es2)
+      es2, st2, timeout = execute(es, ep, a, moved, st)
+      st3, s, f, q = jax.vmap(functools.partial(finish, include=include))(ep, st2, es2, timeout)
+      return es2, st3, s, f, timeout, q
 
     def oracle(key, ep, st, es):
       return ts.oracle(key, ep, st, *poses(es))
 
-    self._fns = dict(reset=reset, step=step)
+    def batch_reset(keys, task_ids, env_index, include):
+      return jax.vmap(functools.partial(reset, include=include))(keys, task_ids, env_index)
+
+    self._fns = dict(reset=batch_reset, step=step)
     self._jit = {}
     self.oracle = jax.jit(jax.vmap(oracle))
 
   def fn(self, name: str, include_oracle_goals: bool):
-    """jit(vmap(reset | step)) with `include_oracle_goals` static (compiled on first use).
+    """jit of the batched reset | step with `include_oracle_goals` static (compiled on first use).
 
     reset(keys uint32 [B, 2], task_ids int32 [B], env_index int32 [B]) -> (episode, exec state,
     task state, qpos); step(exec state, episode, task state, Action, moved bool [B]) ->
     (exec state, task state, success, failure, timeout, qpos), all with a leading B axis."""
     k = (name, bool(include_oracle_goals))
     if k not in self._jit:
-      f = functools.partial(self._fns[name], include=bool(include_oracle_goals))
-      self._jit[k] = jax.jit(jax.vmap(f))
+      self._jit[k] = jax.jit(functools.partial(self._fns[name], include=bool(include_oracle_goals)))
     return self._jit[k]
 
   @property
