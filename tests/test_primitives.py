@@ -6,14 +6,12 @@ compiles in ~15 s (MJX-JAX takes minutes: its variant is marked slow). One batch
 (module fixtures); a small world (3 object slots).
 """
 import jax
-import mujoco
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from vimajax import layout as L
 from vimajax import primitives as P
-from vimajax import scene
 from vimajax import world as W
 from vimajax.assets import encyclopedia as E
 
@@ -179,25 +177,31 @@ def test_unknown_primitive_and_bad_action_name_the_choices(world):
     P.run(world, None, None, "push", loop="for")
 
 
-# (spawn xy, spawn yaw, push start, push end): the small block sits on the segment, a face
-# towards the blade; the blade stops 5 cm short of the end, so the block (1.5 cm half size) ends
-# about 3.25 cm short of it. (Corner first, the 1 g block is kicked off the line: see below.)
+# (spawn xy, spawn yaw, push start, push end): the small block sits on the segment; the blade
+# stops 5 cm short of the end, so the block (1.5 cm half size) ends about 3.25 cm short of it.
+# Pushes of 20-36 cm along the axes and obliquely (16-51 deg to the world axes), the block face-on
+# to the blade or turned up to ~40 deg (it turns face-on against the blade). A block more than
+# ~30 deg off on a 36 cm push can still be turned 1.6 cm off the line: not in this set.
 PUSHES = [
     ((0.5, 0.0), 0.0, (0.45, 0.0), (0.65, 0.0)),
     ((0.45, 0.2), 0.0, (0.45, 0.14), (0.45, 0.40)),
     ((0.6, -0.25), 0.0, (0.65, -0.25), (0.4, -0.25)),
     ((0.6, -0.1), np.pi / 4, (0.65, -0.05), (0.4, -0.3)),  # oblique: see test_push_oblique
-    ((0.3984, 0.2887), -0.2857, (0.36, 0.3), (0.7, 0.2)),  # oblique
+    ((0.3984, 0.2887), -0.2857, (0.36, 0.3), (0.7, 0.2)),  # oblique, 16 deg
+    ((0.5, 0.1), 0.3, (0.45, 0.05), (0.7, 0.3)),  # oblique, block 28 deg off the blade
+    ((0.4, -0.1), 0.0, (0.35, -0.1), (0.67, -0.1)),
+    ((0.55, 0.25), 0.2, (0.6, 0.3), (0.4, 0.05)),  # oblique, block 40 deg off
+    ((0.5, -0.35), 0.0, (0.5, -0.4), (0.5, -0.1)),  # along y at the table's edge
+    ((0.45, 0.0), 1.0, (0.42, -0.03), (0.62, 0.12)),  # oblique, block 20 deg off
 ]
-OBLIQUE = (3, 4)  # PUSHES indices not along a world axis
-_PYRAMIDAL = scene.build(NUM_SLOTS)[0].opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
+OBLIQUE = (3, 4, 5, 7, 9)  # PUSHES indices not along a world axis
+assert len(PUSHES) == N
 
 
 @pytest.fixture(scope="module")
 def push_batch(world):
-  items = [PUSHES[i % len(PUSHES)] for i in range(N)]
-  lay = _stack([_layout([("small block", xy, yaw)], ee=L.SPATULA) for xy, yaw, _, _ in items])
-  act = _stack([_action(p0, 1.0, p1, 0.0) for _, _, p0, p1 in items])  # quaternions are ignored
+  lay = _stack([_layout([("small block", xy, yaw)], ee=L.SPATULA) for xy, yaw, _, _ in PUSHES])
+  act = _stack([_action(p0, 1.0, p1, 0.0) for _, _, p0, p1 in PUSHES])  # quaternions are ignored
   state = world.batch_reset(lay)
   out, info = jax.jit(lambda s, a: P.batch_run(world, s, a, "push"))(state, act)
   pos, _ = jax.jit(jax.vmap(world.object_poses))(out)
@@ -205,13 +209,13 @@ def push_batch(world):
 
 
 def _push_ok(info, pos, i):
-  _, _, p0, p1 = PUSHES[i % len(PUSHES)]
+  _, _, p0, p1 = PUSHES[i]
   p0, p1 = np.array(p0), np.array(p1)
   d = (p1 - p0) / np.linalg.norm(p1 - p0)
   rel = pos[i, :2] - p1
   along, across = rel @ d, rel[0] * d[1] - rel[1] * d[0]
-  print(f"push {i}: {int(info.steps[i])} steps, {along * 100:.1f} cm along the end, "
-        f"{across * 100:.1f} cm aside")
+  print(f"push {i}: {np.linalg.norm(p1 - p0) * 100:.0f} cm, {int(info.steps[i])} steps, "
+        f"{along * 100:.1f} cm along the end, {across * 100:.1f} cm aside")
   # Ahead of the stopped blade (front face 4.75 cm short of p1, block half size 1.5 cm), not
   # flung past the commanded end by more than 1 cm, on the line within 1 cm, and settled.
   return (-0.0325 - 0.005 < along < 0.01 and abs(across) < 0.01 and not info.failed[i]
@@ -220,24 +224,21 @@ def _push_ok(info, pos, i):
 
 def test_push_moves_a_small_block_along_the_segment(push_batch):
   info, pos = push_batch
-  for i in range(N):
-    if i % len(PUSHES) not in OBLIQUE:
-      assert _push_ok(info, pos, i), i
+  bad = [i for i in range(N) if i not in OBLIQUE and not _push_ok(info, pos, i)]
+  assert not bad, bad
 
 
-@pytest.mark.xfail(_PYRAMIDAL, strict=True, reason="known: the scene's pyramidal friction cones (mjcf/scene.xml) "
-                   "are anisotropic: sliding at 16 deg to the world axes the ground friction pulls "
-                   "the block sideways (~3 cm over 30 cm). With cone='elliptic' all pushes pass.")
 def test_push_oblique(push_batch):
+  """Needs isotropic friction: with the pyramidal cones the scene had before (mjcf/scene.xml),
+  ground friction pulled the block towards a world axis, 1.8-2.9 cm off a 16 deg line."""
   info, pos = push_batch
-  assert all(_push_ok(info, pos, i) for i in range(N) if i % len(PUSHES) in OBLIQUE)
+  bad = [i for i in OBLIQUE if not _push_ok(info, pos, i)]
+  assert not bad, bad
 
 
-@pytest.mark.xfail(strict=True, reason="known: pushes of 20-32 cm take 158-224 steps (approach "
-                   "~40, braking to meet the block, decel below friction so it stops with the blade)")
 def test_push_within_the_step_budget(push_batch):
   info, _ = push_batch
-  assert np.all(info.steps <= 200), info.steps
+  assert np.all(info.steps <= 200), info.steps  # issue 3 step budget
 
 
 @pytest.mark.slow  # MJX-JAX compile: 3-10 min on the shared 2-core CPU (seconds once cached)

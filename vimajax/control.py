@@ -157,13 +157,15 @@ def _control_push(cfg: PrimitiveConfig, plan: Plan, c: Ctrl, sn: Sense):
   dist = jnp.minimum(c.u + v * cfg.dt, length)
   up_ = jnp.where(length > 1e-6, dist / jnp.maximum(length, 1e-6), 1.0)
   qp = _seg_at(plan, up_)
-  # C: back off from the pushed objects while lifting over the end point (a blade lifted while
-  # pressed against an object drags it up), then settle.
+  # C: back off from the pushed objects at the push height (a blade lifted while pressed against
+  # an object drags it up), then lift over the end point and settle. The lift is added to the end
+  # of the segment as the column's offset from its push height: no jump at the switch.
   z_ret = jnp.minimum(_max_top(sn, -1) + cfg.retreat, cfg.push_top_height)
-  zc, vzc = _track(cfg, c, jnp.maximum(z_ret, c.z), 1.0)
-  back = _seg_at(plan, jnp.maximum(length - cfg.push_backoff, 0.0) / jnp.maximum(length, 1e-6))
-  qc = _at_height(cfg, plan.col1, zc) + (back - plan.seg[-1]) * _minjerk(
+  lift = c.t >= cfg.backoff_steps
+  zc, vzc = _track(cfg, c, jnp.where(lift, jnp.maximum(z_ret, c.z), c.z), 1.0)
+  f_back = 1.0 - jnp.minimum(cfg.push_backoff, length) / jnp.maximum(length, 1e-6) * _minjerk(
       (c.t + 1.0) / cfg.backoff_steps)
+  qc = _seg_at(plan, f_back) + _at_height(cfg, plan.col1, zc) - _at_height(cfg, plan.col1, floor)
   finished = (c.z >= z_ret - 1e-4) & (sn.speed < cfg.settle_speed) & (c.t >= 2)
 
   st = c.stage

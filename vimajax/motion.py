@@ -36,7 +36,7 @@ class PrimitiveConfig:
   hover: float = 0.015  # m above the slow zone where the tip waits until it is over its target
   align_tol: float = 0.001  # m: tip within this of the target xy before the final descent
   hover_wait: int = 16  # steps: ... or after waiting this long at the hover height
-  push_align_tol: float = 0.004  # m: the same for the blade (it starts 2 cm behind the objects)
+  push_align_tol: float = 0.01  # m: the same for the blade (it starts 2 cm behind the objects)
   push_hover_wait: int = 6
   clearance: float = 0.03  # m kept between the carried bottom and every object top
   lift_clear: float = 0.01  # m the held object rises before the move across starts
@@ -45,11 +45,11 @@ class PrimitiveConfig:
   joint_speed: tuple = (9.0, 9.0, 9.0, 15.0, 15.0, 24.0)  # rad/s caps for the column blends
   min_blend_steps: int = 20
   push_speed: float = 0.9  # m/s, cruise speed of the push
-  push_accel: float = 6.0  # m/s^2 speeding up behind the objects
-  push_decel: float = 4.0  # m/s^2 slowing down: below friction (~g) so objects stop with it
-  push_touch_speed: float = 0.15  # m/s: blade speed when it meets an object
-  push_brake: float = 6.0  # m/s^2: braking towards the next object ahead
-  push_backoff: float = 0.006  # m the blade backs off along -d while it lifts at the end
+  push_accel: float = 10.0  # m/s^2 speeding up behind the objects
+  push_decel: float = 6.0  # m/s^2 slowing down: below friction (~g) so objects stop with it
+  push_touch_speed: float = 0.3  # m/s: blade speed when it meets an object
+  push_brake: float = 10.0  # m/s^2: braking towards the next object ahead
+  push_backoff: float = 0.006  # m the blade backs off along -d at the end, before it lifts
   backoff_steps: int = 6
   touch_gap: float = 0.004  # m: an object nearer than this to the blade counts as being pushed
   blade_half_width: float = 0.025
@@ -209,7 +209,13 @@ def plan_push(cfg: PrimitiveConfig, action: dict, q_start) -> Plan:
   length = jnp.linalg.norm(delta)
   d = jnp.where(length > 1e-6, delta / jnp.maximum(length, 1e-6), jnp.array([1.0, 0.0]))
   p0, p1 = p0 - 0.02 * d, p1 - 0.05 * d  # §1.6: start 2 cm behind, stop 5 cm short
-  yaw = jnp.arctan2(d[1], d[0])  # blade face perpendicular to d; the quaternions are ignored
+  # Blade face perpendicular to d (the quaternions are ignored). The blade is a box centred on the
+  # tool axis, so yaw and yaw + pi are the same blade: take the one nearer the tool's current yaw
+  # (the wrist turns at most pi / 2 on the way in).
+  yaw = jnp.arctan2(d[1], d[0])
+  _, r_now = kin.fk_tool_tip(q_start)
+  flip = jnp.abs(kin.wrap_angle(jnp.arctan2(r_now[1, 0], r_now[0, 0]) - yaw)) > 0.5 * jnp.pi
+  yaw = jnp.where(flip, yaw + jnp.pi, yaw)
   col0, ok0 = _column(cfg, p0, yaw, q_start)
   w = jnp.linspace(0.0, 1.0, cfg.push_waypoints)
   pts = jnp.concatenate([p0 + w[:, None] * (p1 - p0),

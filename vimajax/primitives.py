@@ -22,9 +22,9 @@ Pick-place (stages):
   P  rest there until the object is still (spin, speed), release.
   C  retreat upwards while the objects settle (speed < 5e-3 m/s, §1.6); then done.
 Vertical motion has bounded speed and acceleration (`_track`): a step in speed kicks the servos.
-Push: A as above over p0 - 2 cm d, down to 5 mm, blade yaw atan2(d); a straight push at 5 mm to
-p1 - 5 cm d with a trapezoidal speed that also slows to meet each object ahead at 0.15 m/s;
-C lift and settle.
+Push: A as above over p0 - 2 cm d, down to 5 mm, blade yaw atan2(d) (or + pi, the same blade,
+whichever is nearer the tool's yaw); a straight push at 5 mm to p1 - 5 cm d with a trapezoidal
+speed that also slows to meet each object ahead at 0.3 m/s; C back off 6 mm, lift and settle.
 
 A failed primitive (unreachable waypoint, NaN action, NaN physics, step bound reached) sets
 `failed`; an env whose physics went non-finite is reset to its layout (arm at home).
