@@ -179,7 +179,7 @@ def test_unknown_primitive_and_bad_action_name_the_choices(world):
 
 # (spawn xy, spawn yaw, push start, push end): the small block sits on the segment; the blade
 # stops 5 cm short of the end, so the block (1.5 cm half size) ends about 3.25 cm short of it.
-# Pushes of 20-36 cm along the axes and obliquely (16-51 deg to the world axes), the block face-on
+# Pushes of 20-36 cm along the axes and obliquely (16-45 deg to the world axes), the block face-on
 # to the blade or turned up to ~40 deg (it turns face-on against the blade). A block more than
 # ~30 deg off on a 36 cm push can still be turned 1.6 cm off the line: not in this set.
 PUSHES = [
@@ -249,3 +249,15 @@ def test_pick_place_on_mjx_jax_one_env_vmapped():
   out, info = jax.jit(jax.vmap(lambda s, a: P.pick_place(w, s, a)))(state, act)
   pos, quat = jax.vmap(w.object_poses)(out)
   _check_picks(jax.device_get(info), np.asarray(pos), np.asarray(quat))
+
+
+@pytest.mark.slow  # MJX-JAX compile: minutes on the shared 2-core CPU
+def test_push_on_mjx_jax_batched():
+  w = W.World(W.WorldConfig(num_slots=NUM_SLOTS))
+  lay = _stack([_layout([("small block", xy, yaw)], ee=L.SPATULA) for xy, yaw, _, _ in PUSHES])
+  act = _stack([_action(p0, 1.0, p1, 0.0) for _, _, p0, p1 in PUSHES])
+  out, info = jax.jit(lambda s, a: P.batch_run(w, s, a, "push"))(w.batch_reset(lay), act)
+  info, pos = jax.device_get(info), np.asarray(jax.vmap(w.object_poses)(out)[0])[:, 0]
+  bad = [i for i in range(N) if not _push_ok(info, pos, i)]
+  assert not bad, bad
+  assert np.all(info.steps <= 200), info.steps
