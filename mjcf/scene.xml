@@ -6,8 +6,9 @@
   <compiler angle="radian" autolimits="true"/>
   <!-- 1/240 s and g = 9.8 as VIMA-Bench (PyBullet). Newton with few iterations: see design.md.
        Elliptic (isotropic) friction cones: pyramidal ones pulled a block pushed at 16 deg to the
-       world axes 1.8-2.9 cm off the line. Cost on the CPU (design.md 5b): MJX-Warp 8-slot push
-       loop 346 -> 336 env-steps/s; MJX-JAX 8-object scene 295 -> 211 env-steps/s. -->
+       world axes 1.8-2.9 cm off the line. Cost on the CPU (design.md 5b): MJX-Warp 8 slots, push
+       loop 346 -> 336 env-steps/s, pick-place loop 321 -> 298; MJX-JAX resting 8-object scene
+       295 -> 211 (a dense-Jacobian MJX-Warp world, under 5 slots, is 2-4x slower). -->
   <option timestep="0.0041666667" gravity="0 0 -9.8" integrator="implicitfast" cone="elliptic"
           solver="Newton" iterations="8" ls_iterations="8">
     <flag warmstart="enable"/>
