@@ -83,7 +83,8 @@ def bench_size(n, *, tasks, partition, backend, executor, store_rgb, budget_s, b
   raw, compile_s = _timed(src.generate, reqs)  # compile + one batch
   ok = np.asarray(raw["success"], bool)
   del raw
-  rate = {t: float(np.mean([o for o, r in zip(ok, reqs) if r.task == t])) for t in tasks}
+  seen = {t: [o for o, r in zip(ok, reqs) if r.task == t] for t in tasks}
+  rate = {t: float(np.mean(v)) for t, v in seen.items() if v}  # n < len(tasks): some unseen, kept
   # A task whose oracle (almost) never succeeds would stall the interleaved shards (slot j holds
   # task j % n_tasks): measure without it and report it.
   excluded = {t: r for t, r in rate.items() if r < min_task_success}
@@ -92,7 +93,8 @@ def bench_size(n, *, tasks, partition, backend, executor, store_rgb, budget_s, b
     print(f"[gen n={n}] excluded (warm-up success < {min_task_success}): {excluded}", flush=True)
   if not tasks:
     raise RuntimeError(f"no task reached success {min_task_success} in the warm-up: {rate}")
-  succ = float(np.mean([rate[t] for t in tasks]))
+  kept = [rate[t] for t in tasks if t in rate]
+  succ = float(np.mean(kept)) if kept else min_task_success
   oracle_s = float("nan")
   if oracle_split:
     try:
