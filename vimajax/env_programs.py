@@ -105,10 +105,9 @@ class Programs:
     ee = ees[0] if len(ees) == 1 else None
     if executor == "physics":
       from vimajax import primitives as prim
-      pcfg = prim.PrimitiveConfig()
-      if hasattr(prim, "with_model"):  # model-derived gains: host work, outside any trace
-        pcfg = prim.with_model(pcfg, w.m, w.ix.arm_dof)
-      physics = ro.PhysicsExecutor(w, pcfg, ees)
+      # model-derived gains: host work, done once here rather than in every batch_run trace
+      physics = ro.PhysicsExecutor(w, prim.with_model(prim.PrimitiveConfig(), w.m, w.ix.arm_dof),
+                                   ees)
 
     def poses(es):
       return w.object_poses(es) if executor == "physics" else es

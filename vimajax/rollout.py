@@ -333,10 +333,8 @@ def make_rollout(taskset: TaskSet, policy: Policy, executor, *, observer=None,
   if isinstance(executor, PhysicsExecutor):
     from vimajax import primitives as prim
     ees = tuple(sorted({int(t.ee) for t in taskset.tasks}))
-    cfg = executor.primitive_config or prim.PrimitiveConfig()
-    if hasattr(prim, "with_model"):  # host work (model-derived gains) done here, outside any trace
-      w = executor.world
-      cfg = prim.with_model(cfg, w.m, w.ix.arm_dof)
+    w = executor.world  # model-derived gains: host work, done here rather than in every trace
+    cfg = prim.with_model(executor.primitive_config or prim.PrimitiveConfig(), w.m, w.ix.arm_dof)
     executor = dataclasses.replace(executor, ees=ees, primitive_config=cfg)
   return jax.jit(functools.partial(batched_rollout, taskset, policy, executor, observer=observer,
                                    include_oracle_goals=include_oracle_goals))
