@@ -11,7 +11,11 @@ set -u
 OUT=${OUT:-/tmp/out}
 ART=${ART:-/tmp/artifacts}
 mkdir -p "$OUT" "$ART"
-export MJX_WARP_ENABLED=true MUJOCO_GL=egl PYTHONUNBUFFERED=1
+export MJX_WARP_ENABLED=true PYTHONUNBUFFERED=1
+# mujoco's classic GL renderer needs libEGL; the Warp renderer does not. Without libEGL, importing
+# mujoco with MUJOCO_GL=egl fails, so turn classic GL off there.
+python3 -c "import ctypes.util, sys; sys.exit(ctypes.util.find_library('EGL') is None)" 2>/dev/null \
+  && export MUJOCO_GL=${MUJOCO_GL:-egl} || export MUJOCO_GL=${MUJOCO_GL:-disable}
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.6}  # room for Warp's own buffers
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
 
