@@ -8,8 +8,8 @@
 # packed into $OUT/artifacts.tar.gz, so whatever finished comes back even if the machine is taken
 # back mid-call. Stage limits are in seconds and can be overridden: LIMIT_world=200 bash ...
 set -u
-OUT=${OUT:-/tmp/out}
-ART=${ART:-/tmp/artifacts}
+export OUT=${OUT:-/tmp/out}
+export ART=${ART:-/tmp/artifacts}
 mkdir -p "$OUT" "$ART"
 export MJX_WARP_ENABLED=true PYTHONUNBUFFERED=1
 # mujoco's classic GL renderer needs libEGL; the Warp renderer does not. Without libEGL, importing

@@ -125,11 +125,21 @@ def xla_flops(compiled) -> float:
 
 def init_params(model, key, batch, **kw):
   """model.init: op by op on the CPU (jitted, jaxlib 0.10 CPU deadlocks in the orthogonal inits'
-  concurrent QR calls; shared/notes/stack-probe.md), jitted elsewhere."""
+  concurrent QR calls; shared/notes/stack-probe.md), jitted elsewhere, with trace, compile and run
+  timed apart (printed) so a slow init says where its time goes."""
   init = lambda k, b: model.init(k, b, **kw)
   if jax.default_backend() == "cpu":
     return init(key, batch)
-  return jax.jit(init)(key, batch)
+  t0 = time.perf_counter()
+  lowered = jax.jit(init).lower(key, batch)
+  t1 = time.perf_counter()
+  compiled = lowered.compile()
+  t2 = time.perf_counter()
+  params = jax.block_until_ready(compiled(key, batch))
+  t3 = time.perf_counter()
+  print(f"init: trace+lower {t1 - t0:.1f} s, compile {t2 - t1:.1f} s, run {t3 - t2:.1f} s",
+        flush=True)
+  return params
 
 
 def cpu_safe_dispatch() -> None:

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 
 from vimajax.motion import (ST_APPROACH, ST_CARRY, ST_DONE, ST_PLACE, ST_RETREAT, Ctrl, Plan,
                             PrimitiveConfig, Sense, _at_height, _max_top, _minjerk, _top_at)
+from vimajax.numerics import full_precision
 
 
 
@@ -204,5 +205,5 @@ def _feed_forward(core):
   return control
 
 
-control_pick_place = _feed_forward(_control_pick_place)
-control_push = _feed_forward(_control_push)
+control_pick_place = full_precision(_feed_forward(_control_pick_place))
+control_push = full_precision(_feed_forward(_control_push))

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vimajax import kinematics as kin
+from vimajax.numerics import full_precision
 
 _D1, _D4, _D5, _D6 = (float(kin.DH_D[i]) for i in (0, 3, 4, 5))
 _A2, _A3 = float(kin.DH_A[1]), float(kin.DH_A[2])
@@ -33,6 +34,7 @@ def _dh(theta, i):
   return kin.dh_transform(theta, kin.DH_D[i], kin.DH_A[i], kin.DH_ALPHA[i]).astype(theta.dtype)
 
 
+@full_precision
 def flange_target(target_pos, target_yaw):
   """Flange pose for a tool-tip pose (tool down, yaw). -> float [4, 4]."""
   r_tip = kin.yaw_rotation(target_yaw)
@@ -75,6 +77,7 @@ def _branch(t06, s_shoulder, s_wrist, s_elbow):
 _SIGNS = np.array([[a, b, c] for a in (1, -1) for b in (1, -1) for c in (1, -1)], np.float32)
 
 
+@full_precision
 def analytic_branches(target_pos, target_yaw):
   """All 8 closed-form solutions, raw angles. -> (q float [8, 6], domain violation float [8])."""
   t06 = flange_target(target_pos, target_yaw)
@@ -117,6 +120,7 @@ def _dls_step(q, target_pos, r_target, damping):
   return jnp.clip(q + dq, lo, hi)
 
 
+@full_precision
 def solve(target_pos, target_yaw, q_init, wrap: bool = True, refine_iters: int = 0,
           damping: float = 1e-6):
   """Joint angles putting the tool tip at `target_pos`, pointing down with yaw `target_yaw`.

@@ -18,6 +18,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from vimajax.numerics import full_precision
+
 # Published UR5 DH parameters (metres, radians).
 DH_D = np.array([0.089159, 0.0, 0.0, 0.10915, 0.09465, 0.0823])
 DH_A = np.array([0.0, -0.425, -0.39225, 0.0, 0.0, 0.0])
@@ -48,6 +50,7 @@ def dh_transform(theta, d, a, alpha):
   ])
 
 
+@full_precision
 def fk_frames(q):
   """All DH frames. q: float [6] -> float [7, 4, 4] (frame 0 = base/world ... frame 6 = flange)."""
   frames = [jnp.eye(4, dtype=q.dtype)]
@@ -57,12 +60,14 @@ def fk_frames(q):
   return jnp.stack(frames)
 
 
+@full_precision
 def fk_flange(q):
   """Flange (tool0) pose. q: float [6] -> (pos float [3], rot float [3, 3])."""
   t = fk_frames(q)[-1]
   return t[:3, 3], t[:3, :3]
 
 
+@full_precision
 def fk_tool_tip(q):
   """Tool-tip pose, the IK target. q: float [6] -> (pos float [3], rot float [3, 3])."""
   p6, r6 = fk_flange(q)
@@ -84,6 +89,7 @@ def quat_xyzw_to_yaw(quat):
   return jnp.arctan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)
 
 
+@full_precision
 def rotation_error(rot, rot_target):
   """Angle (radians) between two rotations. [3, 3], [3, 3] -> []."""
   rel = rot.T @ rot_target

@@ -23,6 +23,7 @@ from mujoco import mjx
 
 from vimajax import layout as L
 from vimajax import scene
+from vimajax.numerics import full_precision
 
 IMPLS = ("jax", "warp")
 
@@ -207,6 +208,7 @@ class World:
       qpos = qpos.at[ix.arm_qpos].set(arm)
     return qpos
 
+  @full_precision
   def reset(self, layout: L.Layout, arm_qpos: jnp.ndarray | None = None,
             world_id: jnp.ndarray | int = 0) -> WorldState:
     """Writes the layout: objects at their spawn poses at rest, arm at home (or `arm_qpos`)."""
@@ -226,6 +228,7 @@ class World:
     fwd = mjx.kinematics if self.config.impl == "jax" else mjx.forward
     return state.replace(data=fwd(self.model(state), d))
 
+  @full_precision
   def step(self, state: WorldState, ctrl: jnp.ndarray | None = None, nstep: int = 1) -> WorldState:
     """Advances `nstep` physics steps of 1/240 s with arm joint targets `ctrl` [6]."""
     mx = self.model(state)
@@ -242,6 +245,7 @@ class World:
     d, _ = jax.lax.scan(one, d, None, length=nstep)
     return state.replace(data=d)
 
+  @full_precision
   def settle(self, state: WorldState, max_steps: int = 1000, tol: float = 5e-3,
              chunk: int = 10) -> tuple[WorldState, jnp.ndarray]:
     """Steps (arm ctrl unchanged) until every movable object is slower than `tol` m/s, in chunks
@@ -271,6 +275,7 @@ class World:
     return state.data.qpos[self.ix.arm_qpos]
 
   # ---------------------------------------------------------------------------- suction hook
+  @full_precision
   def attach(self, state: WorldState, slot: jnp.ndarray) -> WorldState:
     """Welds `slot` to the suction cup at the current relative pose: only an active, movable slot
     of a suction env, and only when nothing is held; otherwise returns the state unchanged."""
@@ -300,6 +305,7 @@ class World:
     b = self.ix.slot_body
     return state.data.xpos[b], state.data.xquat[b]
 
+  @full_precision
   def tool_tip_pose(self, state: WorldState) -> tuple[jnp.ndarray, jnp.ndarray]:
     """tool_tip site: pos [3], rotation matrix [3, 3] (identity = tool pointing down)."""
     s = self.ix.tool_tip_site

@@ -26,6 +26,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
+from vimajax.numerics import full_precision
 from vimajax.tasks import base
 from vimajax.tasks.base import (Action, Episode, Goals, PromptSpec, TaskError, TaskState,
                                 TASK_NAMES, clip_action, MAX_GOALS)
@@ -57,9 +58,10 @@ def _load(name: str):
     raise
   if m.NAME != name:
     raise TaskError(f"module {full} declares NAME={m.NAME!r}")
+  fp = full_precision  # geometry in success rules and oracles at float32, also on GPUs
   return Task(name=name, task_id=ALL_TASKS.index(name), module=m, ee=m.EE,
-              default_config=m.default_config, sample=m.sample, init_state=m.init_state,
-              evaluate=m.evaluate, oracle=m.oracle, prompt=m.prompt)
+              default_config=m.default_config, sample=fp(m.sample), init_state=fp(m.init_state),
+              evaluate=fp(m.evaluate), oracle=fp(m.oracle), prompt=m.prompt)
 
 
 TASKS: dict[str, Task] = {n: t for n in ALL_TASKS if (t := _load(n)) is not None}
