@@ -25,7 +25,8 @@ stage_env() {
 }
 stage_world() {
   python3 -m vimajax.sample_render --renderer warp --out "$ART/images" --num-envs 4 --settle 60
-  python3 -m benchmarks.world --backend warp --num-envs "${WORLD_ENVS:-256,1024,4096,16384}" --render warp
+  python3 -m benchmarks.world --backend warp --num-envs "${WORLD_ENVS:-256,1024,4096,16384}" --render warp \
+    ${RENDER_PROFILE:+--render-profile}
 }
 stage_worldjax() { python3 -m benchmarks.world --backend jax --num-envs "${WORLDJAX_ENVS:-1024,4096}" --render none; }
 stage_prim() {

@@ -5,6 +5,7 @@
 
 One frame = front + top, RGB + segmentation, 128 x 256. Compilation and steady state are timed
 separately (after a warm-up call); each figure is appended to benchmarks/results.csv.
+`--render-profile` adds where the render time goes (BVH refit, ray cast variants, unpacking).
 """
 from __future__ import annotations
 
@@ -78,8 +79,52 @@ def bench_render(world: World, state, renderer: str, num_envs: int, reps: int, c
                  num_envs=num_envs, config=cfg)
 
 
+def profile_render(world: World, state, num_envs: int, reps: int, cfg: dict):
+  """Where a Warp frame's time goes: BVH refit alone, the raw ray cast (RGB + segmentation, RGB
+  only, untextured), and the full `WarpRenderer.render` (cast + unpacking to uint8 / slot ids).
+  One row per variant, as ms per batch and frames/s."""
+  from mujoco import mjx
+  from vimajax import render as R
+  wr = R.WarpRenderer(world, num_envs)
+  w = world
+
+  def ctx(**kw):
+    base = dict(cam_res=(R.WIDTH, R.HEIGHT), render_rgb=True, render_depth=False, render_seg=True,
+                use_textures=True, use_shadows=False, cam_active=list(R.CAMERAS),
+                enabled_geom_groups=[R.scene.GROUP_STATIC, R.scene.GROUP_OBJECT],
+                background_color=(1.0, 1.0, 1.0, 1.0), enable_specular=False)
+    return mjx.create_render_context(w.m, nworld=num_envs, **(base | kw))
+
+  def model(s):
+    return w.mx.replace(**R.mode_fields(w, w.env_fields(s.layout, s.held_rel), "obs"))
+
+  def refit_only(rc):
+    return lambda st: jax.vmap(lambda s: mjx.refit_bvh(model(s), s.data, rc.pytree()).qpos)(st)
+
+  def cast(rc, seg: bool):
+    def one(s):
+      mx = model(s)
+      d = mjx.refit_bvh(mx, s.data, rc.pytree())
+      out = (mjx.render_with_segmentation if seg else mjx.render)(mx, d, rc.pytree())
+      return out[:-1]
+    return lambda st: jax.vmap(one)(st)
+
+  rc_full, rc_rgb, rc_flat = ctx(), ctx(render_seg=False), ctx(use_textures=False)
+  variants = {"refit_bvh only": refit_only(rc_full), "cast rgb+seg": cast(rc_full, True),
+              "cast rgb only": cast(rc_rgb, False), "cast rgb+seg untextured": cast(rc_flat, True),
+              "full render (cast + unpack)": wr.render}
+  for name, fn in variants.items():
+    _, _, dt = _timed(jax.jit(fn), state, reps=reps)
+    c = dict(cfg, variant=name)
+    results.append("world", "render_profile_ms", dt * 1e3, "ms", backend="warp",
+                   num_envs=num_envs, config=c)
+    results.append("world", "render_profile_frames_per_s", num_envs / dt, "frames/s",
+                   backend="warp", num_envs=num_envs, config=c)
+  del rc_full, rc_rgb, rc_flat, wr
+
+
 def main(backend: str, num_envs: list[int], nstep: int, reps: int, renderer: str, slots: int,
-         max_contact_points: int, max_geom_pairs: int):
+         max_contact_points: int, max_geom_pairs: int, render_profile: bool = False):
   if backend not in BACKENDS:
     raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
   if renderer not in RENDERERS:
@@ -93,6 +138,8 @@ def main(backend: str, num_envs: list[int], nstep: int, reps: int, renderer: str
     state = bench_physics(world, n, nstep, reps, cfg)
     if renderer != "none":
       bench_render(world, state, renderer, n, reps, cfg)
+    if render_profile and renderer == "warp":
+      profile_render(world, state, n, reps, cfg)
 
 
 if __name__ == "__main__":
@@ -105,6 +152,8 @@ if __name__ == "__main__":
   ap.add_argument("--slots", type=int, default=L.MAX_OBJECTS)
   ap.add_argument("--max-contact-points", type=int, default=64)
   ap.add_argument("--max-geom-pairs", type=int, default=48)
+  ap.add_argument("--render-profile", action="store_true",
+                  help="with --render warp: also time refit / cast / unpack variants")
   a = ap.parse_args()
   main(a.backend, [int(x) for x in a.num_envs.split(",")], a.nstep, a.reps, a.render, a.slots,
-       a.max_contact_points, a.max_geom_pairs)
+       a.max_contact_points, a.max_geom_pairs, a.render_profile)
