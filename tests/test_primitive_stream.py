@@ -137,3 +137,11 @@ def test_bad_input_names_the_choices(world):
     stream_run(world, lay, jax.tree.map(few, act))
   with pytest.raises(ValueError, match="lanes"):
     stream_run(world, lay, act, lanes=0)
+
+
+def test_outcomes_do_not_depend_on_the_refill_schedule(world, lockstep):
+  """Rare refills through one lane: ended slots wait (several at a time), trials still match."""
+  lay, act = _inputs()
+  run = jax.jit(lambda l, a: stream_run(world, l, a, "pick_place", refill_every=50, lanes=1))
+  (pos, quat), info = run(lay, act)
+  _assert_same(jax.device_get((pos, quat, info)), lockstep)
