@@ -124,21 +124,17 @@ def xla_flops(compiled) -> float:
 
 
 def init_params(model, key, batch, **kw):
-  """model.init: op by op on the CPU (jitted, jaxlib 0.10 CPU deadlocks in the orthogonal inits'
-  concurrent QR calls; shared/notes/stack-probe.md), jitted elsewhere, with trace, compile and run
-  timed apart (printed) so a slow init says where its time goes."""
-  init = lambda k, b: model.init(k, b, **kw)
-  if jax.default_backend() == "cpu":
-    return init(key, batch)
+  """model.init's {"params": ...} through `train.train_lib.fast_init` (the same initializers, one
+  vmapped draw per group of equal ones: a jitted model.init compiled ~470 random subgraphs for
+  the 200M policy, ~107 s on an H200), with the abstract trace and the draw timed apart."""
+  from train.train_lib import fast_init, record_param_inits
   t0 = time.perf_counter()
-  lowered = jax.jit(init).lower(key, batch)
+  _, calls = record_param_inits(model, key, batch, **kw)
   t1 = time.perf_counter()
-  compiled = lowered.compile()
+  params = jax.block_until_ready(fast_init(model, key, batch, **kw))
   t2 = time.perf_counter()
-  params = jax.block_until_ready(compiled(key, batch))
-  t3 = time.perf_counter()
-  print(f"init: trace+lower {t1 - t0:.1f} s, compile {t2 - t1:.1f} s, run {t3 - t2:.1f} s",
-        flush=True)
+  print(f"init: trace {t1 - t0:.1f} s, trace + compile + draw {t2 - t1:.1f} s "
+        f"({len(calls)} leaves)", flush=True)
   return params
 
 
