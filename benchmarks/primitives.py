@@ -75,53 +75,91 @@ def errors(pos, quat, xy1, yaw1, symmetry: float):
 
 
 def run(backend: str, num_envs: int, num_trials: int, types: list[str], seed: int = 0,
-        max_seconds: float = float("inf")) -> dict:
-  """Runs the trials; appends rows per type; returns {type: success fraction} for those run."""
+        max_seconds: float = float("inf"), mode: str = "stream", refill_every: int = 8) -> dict:
+  """Runs the trials; appends rows per type; returns {type: success fraction} for those run.
+
+  mode "lockstep": batches of num_envs trials through `primitives.batch_run` (a batch costs its
+  slowest env). "stream": all trials of a type (at least num_envs) through
+  `primitive_stream.stream_run` with num_envs slots (a slot takes the next trial when its
+  primitive ends); the same trials as lockstep (same keys per batch of num_envs). The first call
+  of the compiled program is timed apart; in stream mode it runs the first type once more.
+  `refill_every`: stream refill period in steps (see `vimajax.primitive_stream`)."""
+  from vimajax import primitive_stream as PS
   if backend not in BACKENDS:
     raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
+  if mode not in ("lockstep", "stream"):
+    raise ValueError(f"unknown mode {mode!r}; valid: lockstep, stream")
   names = {o.name: i for i, o in enumerate(E.OBJECTS)}
   bad = [t for t in types if t not in names]
   if bad:
     raise ValueError(f"unknown object types {bad}; valid: {', '.join(default_types())}")
   t_begin = time.perf_counter()
   world = World(WorldConfig(impl=backend, num_envs=num_envs))
-  prim = jax.jit(lambda s, a: P.batch_run(world, s, a, "pick_place"))
   poses = jax.jit(jax.vmap(world.object_poses))
-  cfg = dict(trials=num_trials, seed=seed, max_steps=P.PrimitiveConfig().max_steps)
+  cfg = dict(trials=num_trials, seed=seed, max_steps=P.PrimitiveConfig().max_steps, mode=mode)
+  if mode == "lockstep":
+    prim = jax.jit(lambda s, a: P.batch_run(world, s, a, "pick_place"))
+  else:
+    every = refill_every
+    cfg.update(refill_every=every, lanes=PS.default_lanes(num_envs, every))
+    prim = jax.jit(lambda lay, a: PS.stream_run(world, lay, a, "pick_place", refill_every=every))
   row = lambda metric, value, unit, c=cfg: results.append(
       "primitives", metric, value, unit, backend=backend, num_envs=num_envs, config=c)
   compiled, warm, last_batch, steady_secs, steady_envs = None, False, 0.0, 0.0, 0
   out_rates, all_ok, all_steps = {}, [], []
+  batch = lambda t, b: trials(jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), t),
+                                                 b), t, num_envs, world.ix.num_slots)
+
+  def call(args, what):
+    """One timed call of the compiled program (compiled, and its first call timed apart)."""
+    nonlocal compiled, warm, last_batch
+    if compiled is None:
+      t0 = time.perf_counter()
+      compiled = prim.lower(*args).compile()
+      row(f"compile pick_place {what}", time.perf_counter() - t0, "s")
+    steady = warm
+    for _ in range(1 if warm or mode == "lockstep" else 2):  # stream: a warm-up call first
+      t0 = time.perf_counter()
+      out = jax.block_until_ready(compiled(*args))
+      last_batch = time.perf_counter() - t0
+      if not warm:  # the very first call also loads kernels: timed apart, not in the throughput
+        row(f"first pick_place {what}", last_batch, "s")
+        warm = True
+      else:
+        steady = True
+    return out, steady
+
   for name in types:
     t = names[name]
     sym = E.OBJECTS[t].symmetry
     ok_l, steps_l, ep_l, ey_l, secs, ran = [], [], [], [], 0.0, 0
-    for b in range(0, num_trials, num_envs):
+    if mode == "lockstep":
+      parts = range(0, num_trials, num_envs)
+    else:  # all of the type's trials in one call: the lockstep batches, concatenated
+      n_all = max(num_trials, num_envs)
+      parts = [jax.tree.map(lambda *x: jnp.concatenate(x)[:n_all],
+                            *[batch(t, b) for b in range(0, n_all, num_envs)])]
+    for b in parts:
       if time.perf_counter() - t_begin + last_batch > max_seconds:
         break
-      key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), t), b)
-      lay, act, xy1, yaw1 = trials(key, t, num_envs, world.ix.num_slots)
-      state = world.batch_reset(lay)
-      if compiled is None:
-        t0 = time.perf_counter()
-        compiled = prim.lower(state, act).compile()
-        row("compile pick_place batch", time.perf_counter() - t0, "s")
-      t0 = time.perf_counter()
-      out, info = jax.block_until_ready(compiled(state, act))
-      last_batch = time.perf_counter() - t0
-      if warm:
+      if mode == "lockstep":
+        lay, act, xy1, yaw1 = batch(t, b)
+        (out, info), steady = call((world.batch_reset(lay), act), "batch")
+        pos, quat = jax.device_get(poses(out))
+      else:
+        lay, act, xy1, yaw1 = b
+        ((pos, quat), info), steady = call((lay, act), "stream")
+        pos, quat = jax.device_get((pos, quat))
+      if steady:
         secs += last_batch
-        ran += num_envs
-      else:  # the very first call also loads kernels: timed apart, not in the throughput
-        row("first pick_place batch", last_batch, "s")
-        warm = True
-      pos, quat = jax.device_get(poses(out))
+        ran += len(xy1)
       info = jax.device_get(info)
       ep, ey = errors(np.asarray(pos[:, 0]), np.asarray(quat[:, 0]), np.asarray(xy1),
                       np.asarray(yaw1), sym)
       ok = (ep < POS_TOL) & (ey < YAW_TOL) & ~np.asarray(info.failed)
       for i in np.flatnonzero(~ok)[:5]:  # what failed, to find it again (seed, type, batch, env)
-        print(f"[primitives] fail {name} batch {b} env {i}: {1000 * ep[i]:.1f} mm, "
+        where = (b, i) if mode == "lockstep" else (i - i % num_envs, i % num_envs)
+        print(f"[primitives] fail {name} batch {where[0]} env {where[1]}: {1000 * ep[i]:.1f} mm, "
               f"{np.degrees(ey[i]):.1f} deg, steps {int(info.steps[i])}, "
               f"failed {bool(info.failed[i])}, grasped {bool(info.grasped[i])}")
       ok_l.append(ok)
@@ -167,9 +205,13 @@ def main():
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--max-seconds", type=float, default=float("inf"),
                  help="wall budget: no batch starts that would end after it (est. from the last)")
+  p.add_argument("--mode", default="stream", choices=("lockstep", "stream"),
+                 help="lockstep: batches of --num-envs (batch_run); stream: each type's trials "
+                 "through --num-envs slots (primitive_stream.stream_run; use trials >> num-envs)")
+  p.add_argument("--refill-every", type=int, default=8, help="stream: refill period (steps)")
   a = p.parse_args()
   types = [t.strip() for t in a.types.split(",") if t.strip()] or default_types()
-  run(a.backend, a.num_envs, a.trials, types, a.seed, a.max_seconds)
+  run(a.backend, a.num_envs, a.trials, types, a.seed, a.max_seconds, a.mode, a.refill_every)
 
 
 if __name__ == "__main__":
