@@ -124,10 +124,10 @@ def xla_flops(compiled) -> float:
 
 
 def init_params(model, key, batch, **kw):
-  """model.init's {"params": ...} through `train.train_lib.fast_init` (the same initializers, one
+  """model.init's {"params": ...} through `train.param_init.fast_init` (the same initializers, one
   vmapped draw per group of equal ones: a jitted model.init compiled ~470 random subgraphs for
   the 200M policy, ~107 s on an H200), with the abstract trace and the draw timed apart."""
-  from train.train_lib import fast_init, record_param_inits
+  from train.param_init import fast_init, record_param_inits
   t0 = time.perf_counter()
   _, calls = record_param_inits(model, key, batch, **kw)
   t1 = time.perf_counter()

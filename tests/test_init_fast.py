@@ -1,4 +1,4 @@
-"""train_lib.fast_init: the same parameter tree, shapes, dtypes and per-leaf initializers as
+"""param_init.fast_init: the same parameter tree, shapes, dtypes and per-leaf initializers as
 model.init, with a number of compiled random subgraphs that does not grow with the model (the
 cause of the ~107 s jitted init of the 200M policy on an H200: one inlined subgraph per leaf).
 
@@ -13,7 +13,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from benchmarks import model as bm
 from models import baselines, sizes
-from train import train_lib
+from train import param_init
 
 SMALL = dict(bm.QUICK, dtype="bfloat16", max_prompt_len=64, embed_dim=128, bbox_hidden=64,
              action_hidden=64, head_hidden=128, vit_width=64, vit_output_dim=64)
@@ -30,8 +30,8 @@ def small():
   model, cfg = _model(**SMALL)
   batch = bm.make_batch(2, 2, 3, 8, 1, 2, cfg.frame_hw)
   rngs = {"params": KEY, "dropout": KEY}
-  fast = train_lib.fast_init(model, rngs, batch, deterministic=True)
-  return model, batch, fast, train_lib.init_plan(model, rngs, batch, deterministic=True)
+  fast = param_init.fast_init(model, rngs, batch, deterministic=True)
+  return model, batch, fast, param_init.init_plan(model, rngs, batch, deterministic=True)
 
 
 def test_same_tree_shapes_dtypes_as_model_init(small):
@@ -79,9 +79,9 @@ class _Tiny(nn.Module):
 def test_deterministic_keyed_and_sharded():
   repl = NamedSharding(Mesh(np.asarray(jax.devices()), ("data",)), P())
   x = jnp.zeros((2,), jnp.int32)
-  a = train_lib.fast_init(_Tiny(), KEY, x)
-  b = train_lib.fast_init(_Tiny(), {"params": KEY}, x, out_shardings=repl)
-  c = train_lib.fast_init(_Tiny(), jax.random.key(1), x)
+  a = param_init.fast_init(_Tiny(), KEY, x)
+  b = param_init.fast_init(_Tiny(), {"params": KEY}, x, out_shardings=repl)
+  c = param_init.fast_init(_Tiny(), jax.random.key(1), x)
   for u, v, w in zip(jax.tree.leaves(a), jax.tree.leaves(b), jax.tree.leaves(c)):
     np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
     assert v.sharding == repl
@@ -95,7 +95,7 @@ def test_subgraphs_do_not_grow_with_size():
   for size in ("20M", "200M"):
     model, cfg = _model(size, "minilm-random", dtype="bfloat16", max_prompt_len=256)
     batch = bm.make_batch(1, 1, 9, 32, 2, 8, cfg.frame_hw, 30000)
-    plan = train_lib.init_plan(model, KEY, batch)
+    plan = param_init.init_plan(model, KEY, batch)
     txt = jax.jit(plan.draw_all).lower(KEY).as_text()
     counts[size] = (len(plan.calls), len(plan.groups), txt.count("call @threefry2x32"))
   (leaves20, groups20, tf20), (leaves200, groups200, tf200) = counts["20M"], counts["200M"]
@@ -112,7 +112,7 @@ def test_rejects_non_param_collections():
       return nn.Dense(3)(x)
 
   with pytest.raises(ValueError, match="batch_stats"):
-    train_lib.fast_init(WithState(), KEY, jnp.ones((1, 3)))
+    param_init.fast_init(WithState(), KEY, jnp.ones((1, 3)))
 
 
 @pytest.mark.slow  # model.init op by op: ~70 s on the shared CPU
