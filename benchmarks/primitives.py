@@ -2,16 +2,19 @@
 
     python -m benchmarks.primitives --backend jax --num-envs 4 --trials 8 --types "block,letter A"
     MJX_WARP_ENABLED=true python -m benchmarks.primitives --backend warp --num-envs 4 --trials 4
-    python -m benchmarks.primitives --backend warp --num-envs 4096 --trials 1000 --max-seconds 170
+    python -m benchmarks.primitives --backend warp --num-envs 4096 --trials 1000           # GPU
+    ... --mode lockstep --max-seconds 170    # batches of num-envs, each costs its slowest env
 
 Each trial: one movable object at a random pose (x in [0.3, 0.7], y in [-0.4, 0.4], any yaw),
 picked at its centre with a random tool yaw and placed at a random pose. Success (issue 3): the
 object ends within 1 cm and 5 degrees (modulo its symmetry; symmetry 0 ignores yaw) of the
-commanded pose, and the primitive neither failed nor timed out. One compiled batch program
-(`vimajax.primitives.batch_run`) serves every type: the type is data. Compilation and steady state
-are timed separately. Rows go to benchmarks/results.csv after every type (success %, mean / max
-physics steps, primitives/s, p99 errors), so a run stopped by --max-seconds keeps what it measured;
-types it did not reach get no rows and are named on stdout.
+commanded pose, and the primitive neither failed nor timed out. One compiled program serves every
+type: the type is data. Default mode "stream": every type's trials, mixed, through
+`vimajax.primitive_stream.stream_run` (continuous batching over --num-envs slots); "lockstep":
+batches through `vimajax.primitives.batch_run`. Compilation, the first call and steady state are
+timed apart. Rows go to benchmarks/results.csv (per type: success %, mean / max physics steps,
+p99 errors; all types: success, max steps, primitives/s); in lockstep mode after every type, so a
+run stopped by --max-seconds keeps what it measured.
 """
 from __future__ import annotations
 
@@ -74,17 +77,45 @@ def errors(pos, quat, xy1, yaw1, symmetry: float):
   return err_pos, np.minimum(d, symmetry - d)
 
 
+def _report(row, cfg, name, ok, steps, ep, ey, throughput=None) -> None:
+  """Rows of one object type (or all types: name None)."""
+  c = dict(cfg, object=name, trials=len(ok)) if name else dict(cfg, trials=len(ok))
+  tag = "" if name else " (all types)"
+  row(f"pick_place success{tag}", 100.0 * ok.mean(), "%", c)
+  if name:
+    row("pick_place mean steps", float(steps.mean()), "steps", c)
+  row(f"pick_place max steps{tag}", float(steps.max()), "steps", c)
+  if name:
+    row("pick_place p99 position error", 1000.0 * float(np.quantile(ep, 0.99)), "mm", c)
+    row("pick_place p99 yaw error", float(np.degrees(np.quantile(ey, 0.99))), "deg", c)
+  if throughput:
+    row(f"pick_place throughput{tag}", throughput, "primitives/s", c)
+
+
+def _outcome(name, pos, quat, info, xy1, yaw1, batch_of):
+  """ok, steps, position / yaw errors of one type's trials; prints up to 5 failures."""
+  ep, ey = errors(np.asarray(pos[:, 0]), np.asarray(quat[:, 0]), np.asarray(xy1),
+                  np.asarray(yaw1), E.OBJECTS[[o.name for o in E.OBJECTS].index(name)].symmetry)
+  ok = (ep < POS_TOL) & (ey < YAW_TOL) & ~np.asarray(info.failed)
+  for i in np.flatnonzero(~ok)[:5]:  # what failed, to find it again (seed, type, batch, env)
+    b, e = batch_of(i)
+    print(f"[primitives] fail {name} batch {b} env {e}: {1000 * ep[i]:.1f} mm, "
+          f"{np.degrees(ey[i]):.1f} deg, steps {int(info.steps[i])}, "
+          f"failed {bool(info.failed[i])}, grasped {bool(info.grasped[i])}")
+  return ok, np.asarray(info.steps), ep, ey
+
+
 def run(backend: str, num_envs: int, num_trials: int, types: list[str], seed: int = 0,
         max_seconds: float = float("inf"), mode: str = "stream", refill_every: int = 8) -> dict:
-  """Runs the trials; appends rows per type; returns {type: success fraction} for those run.
+  """Runs the trials; appends rows; returns {type: success fraction} for the types run.
 
-  mode "lockstep": batches of num_envs trials through `primitives.batch_run` (a batch costs its
-  slowest env). "stream": all trials of a type (at least num_envs) through
+  The trials of type t are batches b = 0, num_envs, ... of `trials(fold_in(fold_in(key(seed), t),
+  b))`, cut to num_trials, in both modes. mode "lockstep": each batch of num_envs trials through
+  `primitives.batch_run` (a batch costs its slowest env); rows after every type, and no batch starts
+  past --max-seconds. "stream": the trials of ALL types, in a fixed shuffled order, through
   `primitive_stream.stream_run` with num_envs slots (a slot takes the next trial when its
-  primitive ends); the same trials as lockstep (same keys per batch of num_envs). The first call
-  of the compiled program is timed apart; in stream mode it runs the first type once more.
-  `refill_every`: stream refill period in steps (see `vimajax.primitive_stream`)."""
-  from vimajax import primitive_stream as PS
+  primitive ends): one compiled call, run twice (the first timed apart as the warm-up); the
+  throughput is for the mixed stream (rows "(all types)"). `refill_every`: stream refill period."""
   if backend not in BACKENDS:
     raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
   if mode not in ("lockstep", "stream"):
@@ -95,104 +126,98 @@ def run(backend: str, num_envs: int, num_trials: int, types: list[str], seed: in
     raise ValueError(f"unknown object types {bad}; valid: {', '.join(default_types())}")
   t_begin = time.perf_counter()
   world = World(WorldConfig(impl=backend, num_envs=num_envs))
-  poses = jax.jit(jax.vmap(world.object_poses))
   cfg = dict(trials=num_trials, seed=seed, max_steps=P.PrimitiveConfig().max_steps, mode=mode)
-  if mode == "lockstep":
-    prim = jax.jit(lambda s, a: P.batch_run(world, s, a, "pick_place"))
-  else:
-    every = refill_every
-    cfg.update(refill_every=every, lanes=PS.default_lanes(num_envs, every))
-    prim = jax.jit(lambda lay, a: PS.stream_run(world, lay, a, "pick_place", refill_every=every))
-  row = lambda metric, value, unit, c=cfg: results.append(
+  row = lambda metric, value, unit, c: results.append(
       "primitives", metric, value, unit, backend=backend, num_envs=num_envs, config=c)
-  compiled, warm, last_batch, steady_secs, steady_envs = None, False, 0.0, 0.0, 0
-  out_rates, all_ok, all_steps = {}, [], []
   batch = lambda t, b: trials(jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), t),
                                                  b), t, num_envs, world.ix.num_slots)
+  runner = _lockstep if mode == "lockstep" else _stream
+  rates = runner(world, cfg, row, batch, names, types, num_envs, num_trials, t_begin, max_seconds,
+                 refill_every)
+  print(f"[primitives] wall {time.perf_counter() - t_begin:.1f} s")
+  return rates
 
-  def call(args, what):
-    """One timed call of the compiled program (compiled, and its first call timed apart)."""
-    nonlocal compiled, warm, last_batch
-    if compiled is None:
-      t0 = time.perf_counter()
-      compiled = prim.lower(*args).compile()
-      row(f"compile pick_place {what}", time.perf_counter() - t0, "s")
-    steady = warm
-    for _ in range(1 if warm or mode == "lockstep" else 2):  # stream: a warm-up call first
-      t0 = time.perf_counter()
-      out = jax.block_until_ready(compiled(*args))
-      last_batch = time.perf_counter() - t0
-      if not warm:  # the very first call also loads kernels: timed apart, not in the throughput
-        row(f"first pick_place {what}", last_batch, "s")
-        warm = True
-      else:
-        steady = True
-    return out, steady
 
+def _timed_call(compiled, args):
+  t0 = time.perf_counter()
+  out = jax.block_until_ready(compiled(*args))
+  return out, time.perf_counter() - t0
+
+
+def _lockstep(world, cfg, row, batch, names, types, num_envs, num_trials, t_begin, max_seconds,
+              _refill_every):
+  prim = jax.jit(lambda s, a: P.batch_run(world, s, a, "pick_place"))
+  poses = jax.jit(jax.vmap(world.object_poses))
+  compiled, last, rates, all_ok, all_steps, secs, ran = None, 0.0, {}, [], [], 0.0, 0
   for name in types:
-    t = names[name]
-    sym = E.OBJECTS[t].symmetry
-    ok_l, steps_l, ep_l, ey_l, secs, ran = [], [], [], [], 0.0, 0
-    if mode == "lockstep":
-      parts = range(0, num_trials, num_envs)
-    else:  # all of the type's trials in one call: the lockstep batches, concatenated
-      n_all = max(num_trials, num_envs)
-      parts = [jax.tree.map(lambda *x: jnp.concatenate(x)[:n_all],
-                            *[batch(t, b) for b in range(0, n_all, num_envs)])]
-    for b in parts:
-      if time.perf_counter() - t_begin + last_batch > max_seconds:
+    t, parts = names[name], []
+    for b in range(0, num_trials, num_envs):
+      if time.perf_counter() - t_begin + last > max_seconds:
         break
-      if mode == "lockstep":
-        lay, act, xy1, yaw1 = batch(t, b)
-        (out, info), steady = call((world.batch_reset(lay), act), "batch")
-        pos, quat = jax.device_get(poses(out))
-      else:
-        lay, act, xy1, yaw1 = b
-        ((pos, quat), info), steady = call((lay, act), "stream")
-        pos, quat = jax.device_get((pos, quat))
-      if steady:
-        secs += last_batch
-        ran += len(xy1)
-      info = jax.device_get(info)
-      ep, ey = errors(np.asarray(pos[:, 0]), np.asarray(quat[:, 0]), np.asarray(xy1),
-                      np.asarray(yaw1), sym)
-      ok = (ep < POS_TOL) & (ey < YAW_TOL) & ~np.asarray(info.failed)
-      for i in np.flatnonzero(~ok)[:5]:  # what failed, to find it again (seed, type, batch, env)
-        where = (b, i) if mode == "lockstep" else (i - i % num_envs, i % num_envs)
-        print(f"[primitives] fail {name} batch {where[0]} env {where[1]}: {1000 * ep[i]:.1f} mm, "
-              f"{np.degrees(ey[i]):.1f} deg, steps {int(info.steps[i])}, "
-              f"failed {bool(info.failed[i])}, grasped {bool(info.grasped[i])}")
-      ok_l.append(ok)
-      steps_l.append(np.asarray(info.steps))
-      ep_l.append(ep)
-      ey_l.append(ey)
-    if not ok_l:
+      lay, act, xy1, yaw1 = batch(t, b)
+      args = (world.batch_reset(lay), act)
+      if compiled is None:
+        t0 = time.perf_counter()
+        compiled = prim.lower(*args).compile()
+        row("compile pick_place batch", time.perf_counter() - t0, "s", cfg)
+        _, first = _timed_call(compiled, args)  # also loads kernels: timed apart
+        row("first pick_place batch", first, "s", cfg)
+      (out, info), last = _timed_call(compiled, args)
+      secs, ran = secs + last, ran + len(xy1)
+      pos, quat = jax.device_get(poses(out))
+      parts.append(_outcome(name, pos, quat, jax.device_get(info), xy1, yaw1,
+                            lambda i, b=b: (b, i)))
+    if not parts:
       print(f"[primitives] {name}: not reached within --max-seconds {max_seconds}")
       continue
-    n = min(num_trials, sum(len(o) for o in ok_l))
-    ok, steps = np.concatenate(ok_l)[:n], np.concatenate(steps_l)[:n]
-    ep, ey = np.concatenate(ep_l)[:n], np.concatenate(ey_l)[:n]
-    c = dict(cfg, object=name, trials=n)
-    row("pick_place success", 100.0 * ok.mean(), "%", c)
-    row("pick_place mean steps", float(steps.mean()), "steps", c)
-    row("pick_place max steps", float(steps.max()), "steps", c)
-    row("pick_place p99 position error", 1000.0 * float(np.quantile(ep, 0.99)), "mm", c)
-    row("pick_place p99 yaw error", float(np.degrees(np.quantile(ey, 0.99))), "deg", c)
-    if ran:
-      row("pick_place throughput", ran / max(secs, 1e-9), "primitives/s", c)
-    out_rates[name] = float(ok.mean())
+    ok, steps, ep, ey = (np.concatenate(x)[:num_trials] for x in zip(*parts))
+    _report(row, cfg, name, ok, steps, ep, ey)
+    rates[name] = float(ok.mean())
     all_ok.append(ok)
     all_steps.append(steps)
-    steady_secs, steady_envs = steady_secs + secs, steady_envs + ran
   if all_ok:
-    c = dict(cfg, objects=len(all_ok), trials=int(sum(len(o) for o in all_ok)))
-    row("pick_place success (all types)", 100.0 * np.concatenate(all_ok).mean(), "%", c)
-    row("pick_place max steps (all types)", float(np.concatenate(all_steps).max()), "steps", c)
-    if steady_envs:
-      row("pick_place throughput (all types)", steady_envs / max(steady_secs, 1e-9),
-          "primitives/s", c)
-  print(f"[primitives] wall {time.perf_counter() - t_begin:.1f} s")
-  return out_rates
+    c = dict(cfg, objects=len(all_ok))
+    _report(row, c, None, np.concatenate(all_ok), np.concatenate(all_steps), None, None,
+            ran / max(secs, 1e-9) if ran else None)
+  return rates
+
+
+def _stream(world, cfg, row, batch, names, types, num_envs, num_trials, t_begin, max_seconds,
+            refill_every):
+  from vimajax import primitive_stream as PS
+  cat = lambda parts: jax.tree.map(lambda *x: jnp.concatenate(x), *parts)
+  per_type = [cat([batch(names[n], b) for b in range(0, num_trials, num_envs)]) for n in types]
+  per_type = [jax.tree.map(lambda x: x[:num_trials], p) for p in per_type]
+  lay, act, xy1, yaw1 = cat(per_type)
+  total = len(xy1)
+  if total < num_envs:
+    raise ValueError(f"stream mode needs at least --num-envs trials in all ({total} < "
+                     f"{num_envs}): raise --trials or add --types")
+  order = np.random.default_rng(cfg["seed"]).permutation(total)  # mix the types in the stream
+  lay, act = jax.tree.map(lambda x: x[order], (lay, act))
+  cfg = dict(cfg, refill_every=refill_every, lanes=PS.default_lanes(num_envs, refill_every),
+             objects=len(types))
+  prim = jax.jit(lambda la, a: PS.stream_run(world, la, a, "pick_place", refill_every=refill_every))
+  t0 = time.perf_counter()
+  compiled = prim.lower(lay, act).compile()
+  row("compile pick_place stream", time.perf_counter() - t0, "s", cfg)
+  _, first = _timed_call(compiled, (lay, act))
+  row("first pick_place stream", first, "s", cfg)
+  ((pos, quat), info), secs = _timed_call(compiled, (lay, act))
+  back = np.argsort(order)  # stream order -> trial order (types in blocks of num_trials)
+  pos, quat, info = jax.tree.map(lambda x: np.asarray(x)[back], jax.device_get((pos, quat, info)))
+  rates, all_ok, all_steps = {}, [], []
+  for j, name in enumerate(types):
+    sl = slice(j * num_trials, (j + 1) * num_trials)
+    ok, steps, ep, ey = _outcome(name, pos[sl], quat[sl], jax.tree.map(lambda x: x[sl], info),
+                                 xy1[sl], yaw1[sl], lambda i: divmod(i, num_envs))
+    _report(row, cfg, name, ok, steps, ep, ey)
+    rates[name] = float(ok.mean())
+    all_ok.append(ok)
+    all_steps.append(steps)
+  _report(row, cfg, None, np.concatenate(all_ok), np.concatenate(all_steps), None, None,
+          total / max(secs, 1e-9))
+  return rates
 
 
 def main():
@@ -206,8 +231,8 @@ def main():
   p.add_argument("--max-seconds", type=float, default=float("inf"),
                  help="wall budget: no batch starts that would end after it (est. from the last)")
   p.add_argument("--mode", default="stream", choices=("lockstep", "stream"),
-                 help="lockstep: batches of --num-envs (batch_run); stream: each type's trials "
-                 "through --num-envs slots (primitive_stream.stream_run; use trials >> num-envs)")
+                 help="lockstep: batches of --num-envs (batch_run); stream: all types' trials, mixed, "
+                 "through --num-envs slots (primitive_stream.stream_run)")
   p.add_argument("--refill-every", type=int, default=8, help="stream: refill period (steps)")
   a = p.parse_args()
   types = [t.strip() for t in a.types.split(",") if t.strip()] or default_types()
