@@ -139,6 +139,7 @@ def test_bad_input_names_the_choices(world):
     stream_run(world, lay, act, lanes=0)
 
 
+@pytest.mark.slow  # a second stream program: ~35 s more compile on the CI CPU
 def test_outcomes_do_not_depend_on_the_refill_schedule(world, lockstep):
   """Rare refills through one lane: ended slots wait (several at a time), trials still match."""
   lay, act = _inputs()
