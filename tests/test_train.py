@@ -4,6 +4,7 @@ statistics, overfitting 8 episodes, and bitwise resume.
 Model used for the training tests: the real 2M controller (E=256, 1 block, 8+8 heads) and real
 action heads, with CPU stand-ins for the big encoders: a random 2-layer 32-wide BERT instead of
 MiniLM (`lm.tiny`, same tokenizer) and a 1-layer 32-wide crop ViT / bbox MLP instead of 768x4.
+The training runs here share one recipe (`RECIPE`), so they compile one train step between them.
 """
 from __future__ import annotations
 
@@ -32,8 +33,21 @@ def dataset(tmp_path_factory):
   return str(root)
 
 
+# The overfit recipe (issue #7: the 2M model reaches >= 95% action-bin accuracy on 8 episodes within
+# a bounded number of steps): all 8 episodes in every batch (tiny_train: batch 8), dropout off,
+# AdamW(b2=0.98, no weight decay, global-norm clip 1) at 2e-3 after a 20-step warm-up, cosine to 0
+# over 80 more. Measured on this CPU (eval every 10 steps): 0.52 at step 20, 0.81 at 30, 0.91-0.93 at
+# 40-60, 1.00 from step 70 to 100. For comparison, dropout 0.1 + augmentation gave 0.94 at step 100;
+# constant 3e-3 with b2 0.95 stalled near 0.55; the old batch-4 lr-1e-3 recipe needed ~1500 steps.
+# The resume test uses the same recipe (an identical train step: the persistent compilation cache
+# serves it instead of a second ~1 min compile).
+RECIPE = {"model.dropout": 0.0, "lr": 2e-3, "b2": 0.98, "weight_decay": 0.0, "grad_clip": 1.0,
+          "warmup_steps": 20, "cosine_steps": 80, "end_lr_factor": 0.0}
+OVERFIT_STEPS = 100
+
+
 def tiny_config(dataset, **kw):
-  defaults = dict(val_dataset=dataset, warmup_steps=10, cosine_steps=1000, log_every=10)
+  defaults = dict(val_dataset=dataset, log_every=10, **RECIPE)
   return tiny_train.tiny_config(dataset, **{**defaults, **kw})
 
 
@@ -184,8 +198,9 @@ def test_pipeline_batches_and_resumed_order(dataset):
     np.testing.assert_array_equal(b1.obs.crops, b2.obs.crops)  # augmentation replays too
   b, info = full[0]
   t = info["t_pad"]
-  assert t == 4 and b.obs.crops.shape == (4, t, 2, 9, 3, 32, 32) and b.actions.shape == (4, t, 12)
-  assert b.prompt.images.crops.shape == (4, 8, 2, 8, 3, 32, 32)
+  assert t == 3 and b.obs.crops.shape == (8, t, 2, 9, 3, 32, 32) and b.actions.shape == (8, t, 12)
+  assert b.prompt.images.crops.shape == (8, 8, 2, 8, 3, 32, 32)
+  assert sorted(info["ids"]) == list(range(8))  # batch 8 = the whole set, in a seeded order
   n = b.step_mask.sum(1)
   assert (n >= 1).all() and not b.obs.obj_mask[~b.step_mask].any()  # padded steps carry nothing
   assert (b.prompt.item_type == 2).any() and (b.prompt.item_type == 1).any()
@@ -237,13 +252,18 @@ def test_augmentation_statistics(dataset):
 def overfit_run(dataset, tmp_path_factory):
   from train import train_lib
   wd = tmp_path_factory.mktemp("overfit")
-  c = tiny_config(dataset, num_train_steps=1500, cosine_steps=1500, eval_every=250, log_every=50)
+  # Augmentation off (no random extra objects); one evaluation, after the last step.
+  c = tiny_config(dataset, num_train_steps=OVERFIT_STEPS, eval_every=OVERFIT_STEPS,
+                  **{"aug.probs": (1.0,)})
   return train_lib.train_and_evaluate(c, wd, log=lambda *_: None), wd
 
 
 def test_overfit_eight_episodes(overfit_run):
   summary, wd = overfit_run
-  assert summary["best_val_acc"] >= 0.95, summary["final_eval"]  # within 1500 steps
+  assert summary["step"] == OVERFIT_STEPS
+  acc = summary["final_eval"]["acc/mean"]  # the same 8 episodes, no augmentation
+  assert acc >= 0.95, summary["final_eval"]  # within OVERFIT_STEPS steps
+  assert summary["best_val_acc"] == pytest.approx(acc)
   for f in ("train.csv", "eval.csv", "curves.png", "summary.json", "config.json"):
     assert (wd / f).exists(), f
   assert any((wd / "tb").iterdir())
