@@ -38,7 +38,7 @@ def dataset(tmp_path_factory):
 # AdamW(b2=0.98, no weight decay, global-norm clip 1) at 2e-3 after a 20-step warm-up, cosine to 0
 # over 80 more. Measured on this CPU (eval every 10 steps): 0.52 at step 20, 0.81 at 30, 0.91-0.93
 # at 40-60, 1.00 from step 70 to 100. For comparison, dropout 0.1 + augmentation gave 0.94 at step
-# 100; constant 3e-3 with b2 0.95 stalled near 0.55; the old batch-4 lr-1e-3 recipe took ~1500 steps.
+# 100; constant 3e-3 with b2 0.95 stalled near 0.55; the old batch-4 lr-1e-3 recipe took 1500 steps.
 # The resume test uses the same recipe (an identical train step: the persistent compilation cache
 # serves it instead of a second ~1 min compile).
 RECIPE = {"model.dropout": 0.0, "lr": 2e-3, "b2": 0.98, "weight_decay": 0.0, "grad_clip": 1.0,
