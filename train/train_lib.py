@@ -145,7 +145,8 @@ def init_state(config, model, tx_fn, lm_params, example, repl):
     params = dict(params, lm=jax.device_put(jax.tree.map(lambda p: jnp.asarray(p, jnp.float32),
                                                          lm_params), repl))
   tx, schedule = tx_fn(params)
-  state = TrainState(jnp.zeros((), jnp.int32), params, jax.jit(tx.init, out_shardings=repl)(params))
+  step0 = jax.device_put(jnp.zeros((), jnp.int32), repl)  # as train_step returns it: no 2nd compile
+  state = TrainState(step0, params, jax.jit(tx.init, out_shardings=repl)(params))
   return state, tx, schedule, jax.random.fold_in(key, 2)
 
 
