@@ -81,7 +81,8 @@ def bench_render(world: World, state, renderer: str, num_envs: int, reps: int, c
 
 def profile_render(world: World, state, num_envs: int, reps: int, cfg: dict):
   """Where a Warp frame's time goes: BVH refit alone, the raw ray cast (RGB + segmentation, RGB
-  only, untextured), and the full `WarpRenderer.render` (cast + unpacking to uint8 / slot ids).
+  only, untextured, face normals, fewer lighting terms), and the full `WarpRenderer.render` (cast
+  + unpacking to uint8 / slot ids).
   One row per variant, as ms per batch and frames/s."""
   from mujoco import mjx
   from vimajax import render as R
@@ -110,8 +111,12 @@ def profile_render(world: World, state, num_envs: int, reps: int, cfg: dict):
     return lambda st: jax.vmap(one)(st)
 
   rc_full, rc_rgb, rc_flat = ctx(), ctx(render_seg=False), ctx(use_textures=False)
+  rc_facet = ctx(enable_vertex_normals=False)  # flat shading: no normal interpolation
+  rc_light = ctx(enable_emission=False, enable_per_light_ambient=False)  # lighting terms
   variants = {"refit_bvh only": refit_only(rc_full), "cast rgb+seg": cast(rc_full, True),
               "cast rgb only": cast(rc_rgb, False), "cast rgb+seg untextured": cast(rc_flat, True),
+              "cast rgb+seg face normals": cast(rc_facet, True),
+              "cast rgb+seg no emission/per-light ambient": cast(rc_light, True),
               "full render (cast + unpack)": wr.render}
   for name, fn in variants.items():
     _, _, dt = _timed(jax.jit(fn), state, reps=reps)
@@ -120,7 +125,7 @@ def profile_render(world: World, state, num_envs: int, reps: int, cfg: dict):
                    num_envs=num_envs, config=c)
     results.append("world", "render_profile_frames_per_s", num_envs / dt, "frames/s",
                    backend="warp", num_envs=num_envs, config=c)
-  del rc_full, rc_rgb, rc_flat, wr
+  del rc_full, rc_rgb, rc_flat, rc_facet, rc_light, wr
 
 
 def main(backend: str, num_envs: list[int], nstep: int, reps: int, renderer: str, slots: int,
