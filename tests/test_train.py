@@ -39,8 +39,8 @@ def dataset(tmp_path_factory):
 # over 80 more. Measured on this CPU (eval every 10 steps): 0.52 at step 20, 0.81 at 30, 0.91-0.93
 # at 40-60, 1.00 from step 70 to 100. For comparison, dropout 0.1 + augmentation gave 0.94 at step
 # 100; constant 3e-3 with b2 0.95 stalled near 0.55; the old batch-4 lr-1e-3 recipe took 1500 steps.
-# The resume test uses the same recipe (an identical train step: the persistent compilation cache
-# serves it instead of a second ~1 min compile).
+# The resume test uses the same recipe but with dropout on, so it also checks that the dropout keys
+# replay after a resume (a second train-step compile, ~40 s here).
 RECIPE = {"model.dropout": 0.0, "lr": 2e-3, "b2": 0.98, "weight_decay": 0.0, "grad_clip": 1.0,
           "warmup_steps": 20, "cosine_steps": 80, "end_lr_factor": 0.0}
 OVERFIT_STEPS = 100
@@ -279,7 +279,9 @@ def test_resume_matches_uninterrupted(dataset, tmp_path):
   import jax
   from train import train_lib
   quiet = lambda *_: None
-  c = tiny_config(dataset, num_train_steps=4, checkpoint_every=2, eval_every=100)
+  # Dropout on (the recipe turns it off): a resumed run must also replay the dropout keys.
+  c = tiny_config(dataset, num_train_steps=4, checkpoint_every=2, eval_every=100,
+                  **{"model.dropout": 0.1})
   full = train_lib.train_and_evaluate(c, tmp_path / "full", log=quiet)
   part = train_lib.train_and_evaluate(base.override(c, {"halt_after_steps": 2}), tmp_path / "cut",
                                       log=quiet)
