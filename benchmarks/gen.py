@@ -30,7 +30,9 @@ import sys
 import tempfile
 import time
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+from vimajax.headless import default_gl
+
+default_gl()  # before mujoco is imported: egl, osmesa or off
 
 import jax
 import jax.numpy as jnp

@@ -12,10 +12,9 @@ export OUT=${OUT:-/tmp/out}
 export ART=${ART:-/tmp/artifacts}
 mkdir -p "$OUT" "$ART"
 export MJX_WARP_ENABLED=true PYTHONUNBUFFERED=1
-# mujoco's classic GL renderer needs libEGL; the Warp renderer does not. Without libEGL, importing
-# mujoco with MUJOCO_GL=egl fails, so turn classic GL off there.
-python3 -c "import ctypes.util, sys; sys.exit(ctypes.util.find_library('EGL') is None)" 2>/dev/null \
-  && export MUJOCO_GL=${MUJOCO_GL:-egl} || export MUJOCO_GL=${MUJOCO_GL:-disable}
+# egl where libEGL exists, else osmesa, else classic GL off (vimajax/headless.py): the GPU host has
+# no libEGL, and import mujoco fails with MUJOCO_GL=egl there. Warp rendering needs no GL.
+export MUJOCO_GL=${MUJOCO_GL:-$(python3 -c "import ctypes.util as u; print('egl' if u.find_library('EGL') else 'osmesa' if u.find_library('OSMesa') else 'disable')")}
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.6}  # room for Warp's own buffers
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
 

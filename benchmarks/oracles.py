@@ -21,7 +21,9 @@ import os
 import sys
 import time
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+from vimajax.headless import default_gl
+
+default_gl()  # before mujoco is imported: egl, osmesa or off
 
 import jax
 import jax.numpy as jnp

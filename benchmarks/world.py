@@ -10,10 +10,11 @@ separately (after a warm-up call); each figure is appended to benchmarks/results
 from __future__ import annotations
 
 import argparse
-import os
 import time
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; read when mujoco is imported
+from vimajax.headless import default_gl
+
+default_gl()  # before mujoco is imported: egl, osmesa or off
 
 import jax
 import jax.numpy as jnp

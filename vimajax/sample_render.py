@@ -11,7 +11,9 @@ from __future__ import annotations
 import argparse
 import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; read when mujoco is imported
+from vimajax.headless import default_gl
+
+default_gl()  # before mujoco is imported: egl, osmesa or off
 
 import jax
 import jax.numpy as jnp

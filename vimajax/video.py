@@ -14,11 +14,12 @@ shared rollout (`vimajax.rollout`) and replays its actions through the env.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; read when mujoco is imported
+from vimajax.headless import default_gl
+
+default_gl()  # before mujoco is imported: egl, osmesa or off
 
 import jax
 import numpy as np
