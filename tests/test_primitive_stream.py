@@ -139,9 +139,10 @@ def test_bad_input_names_the_choices(world):
     stream_run(world, lay, act, lanes=0)
 
 
-@pytest.mark.slow  # a second stream program: ~35 s more compile on the CI CPU
 def test_outcomes_do_not_depend_on_the_refill_schedule(world, lockstep):
-  """Rare refills through one lane: ended slots wait (several at a time), trials still match."""
+  """Rare refills through one lane: ended slots wait (several at a time), trials still match.
+  Also the only test of lanes < N (a vmapped reset of fewer envs than MJX-Warp's worlds), the
+  GPU case (656 lanes of 4096 slots); a second compiled stream, ~40 s here."""
   lay, act = _inputs()
   run = jax.jit(lambda l, a: stream_run(world, l, a, "pick_place", refill_every=50, lanes=1))
   (pos, quat), info = run(lay, act)
