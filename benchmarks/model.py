@@ -127,14 +127,14 @@ def init_params(model, key, batch, **kw):
   """model.init's {"params": ...} through `train.param_init.fast_init` (the same initializers, one
   vmapped draw per group of equal ones: a jitted model.init compiled ~470 random subgraphs for
   the 200M policy, ~107 s on an H200), with the abstract trace and the draw timed apart."""
-  from train.param_init import fast_init, record_param_inits
+  from train.param_init import fast_init, init_plan
   t0 = time.perf_counter()
-  _, calls = record_param_inits(model, key, batch, **kw)
+  plan = init_plan(model, key, batch, **kw)
   t1 = time.perf_counter()
-  params = jax.block_until_ready(fast_init(model, key, batch, **kw))
+  params = jax.block_until_ready(fast_init(model, key, batch, plan=plan, **kw))
   t2 = time.perf_counter()
-  print(f"init: trace {t1 - t0:.1f} s, trace + compile + draw {t2 - t1:.1f} s "
-        f"({len(calls)} leaves)", flush=True)
+  print(f"init: trace {t1 - t0:.1f} s, compile + draw {t2 - t1:.1f} s "
+        f"({len(plan.calls)} leaves, {len(plan.groups)} groups)", flush=True)
   return params
 
 

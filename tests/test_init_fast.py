@@ -30,8 +30,8 @@ def small():
   model, cfg = _model(**SMALL)
   batch = bm.make_batch(2, 2, 3, 8, 1, 2, cfg.frame_hw)
   rngs = {"params": KEY, "dropout": KEY}
-  fast = param_init.fast_init(model, rngs, batch, deterministic=True)
-  return model, batch, fast, param_init.init_plan(model, rngs, batch, deterministic=True)
+  plan = param_init.init_plan(model, rngs, batch, deterministic=True)
+  return model, batch, param_init.fast_init(model, rngs, batch, plan=plan, deterministic=True), plan
 
 
 def test_same_tree_shapes_dtypes_as_model_init(small):

@@ -120,7 +120,7 @@ def init_plan(model, key, example, **kw) -> InitPlan:
   return InitPlan(calls, [tuple(m) for m in groups.values()], shapes)
 
 
-def fast_init(model, key, example, *, out_shardings=None, **kw):
+def fast_init(model, key, example, *, out_shardings=None, plan: InitPlan | None = None, **kw):
   """`model.init(key, example, **kw)` ({"params": ...}) with few compiled subgraphs.
 
   Same tree, shapes, dtypes and per-leaf initializers as model.init; each leaf gets its own key
@@ -129,8 +129,9 @@ def fast_init(model, key, example, *, out_shardings=None, **kw):
   (out_shardings as given). On the CPU one small jit per group, so no program holds two of the
   orthogonal inits' LAPACK QR calls (jaxlib 0.10 CPU deadlocks running them concurrently;
   shared/notes/stack-probe.md); shardings are then applied with device_put.
-  key: a key, or a dict of rngs with "params" (the one the initializers use)."""
-  plan = init_plan(model, key, example, **kw)
+  key: a key, or a dict of rngs with "params" (the one the initializers use). plan: the
+  `init_plan(model, key, example, **kw)` when the caller already has it (no second trace)."""
+  plan = init_plan(model, key, example, **kw) if plan is None else plan
   pkey = key["params"] if isinstance(key, dict) else key
   if jax.default_backend() == "cpu":
     params = plan.assemble([_compile(jax.jit(plan.draw, static_argnums=1).lower(pkey, m))(pkey)

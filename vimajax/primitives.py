@@ -42,10 +42,10 @@ from flax import struct
 from vimajax import ik
 from vimajax import kinematics as kin
 from vimajax import scene
-from vimajax.numerics import full_precision
 from vimajax.control import control_pick_place, control_push  # noqa: F401
 from vimajax.motion import (PICK, POS_HIGH, POS_LOW, PUSH, Ctrl, Plan, PrimitiveConfig,  # noqa: F401
                             Sense, clip_action, init_ctrl, plan_pick_place, plan_push)
+from vimajax.numerics import full_precision
 
 
 @struct.dataclass
@@ -267,14 +267,12 @@ def batch_run(world, states, actions: dict, kind: str = "pick_place",
   return jax.vmap(lambda p, s0, s, cc: _finish(world, cfg, p, s0, s, cc))(plan, states, st, c)
 
 
-@full_precision
 def pick_place(world, state, action: dict, cfg: PrimitiveConfig = PrimitiveConfig(),
                loop: str = "while"):
   """Suction pick at pose0 and place at pose1 (§1.6). One env -> (WorldState, PrimitiveInfo)."""
   return run(world, state, action, "pick_place", cfg, loop)
 
 
-@full_precision
 def push(world, state, action: dict, cfg: PrimitiveConfig = PrimitiveConfig(), loop: str = "while"):
   """Spatula push from pose0 to pose1 (§1.6). One env -> (WorldState, PrimitiveInfo)."""
   return run(world, state, action, "push", cfg, loop)
