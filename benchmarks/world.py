@@ -10,7 +10,6 @@ separately (after a warm-up call); each figure is appended to benchmarks/results
 from __future__ import annotations
 
 import argparse
-import time
 
 from vimajax.headless import default_gl
 
@@ -21,6 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import results
+from benchmarks.render_profile import profile_render
+from benchmarks.timing import timed
 from vimajax import layout as L
 from vimajax.sample_render import random_layout, stack
 from vimajax.world import World, WorldConfig
@@ -39,21 +40,11 @@ def layouts(num_envs: int, num_objects: int = 8, seed: int = 0) -> L.Layout:
   return jax.tree.map(lambda x: x[idx], base)
 
 
-def _timed(fn, *args, reps: int):
-  t = time.perf_counter()
-  out = jax.block_until_ready(fn(*args))
-  first = time.perf_counter() - t
-  t = time.perf_counter()
-  for _ in range(reps):
-    out = jax.block_until_ready(fn(*args))
-  return out, first, (time.perf_counter() - t) / max(reps, 1)
-
-
 def bench_physics(world: World, num_envs: int, nstep: int, reps: int, cfg: dict) -> World:
   lays = layouts(num_envs)
-  state, t_reset, _ = _timed(world.batch_reset, lays, reps=0)
+  state, t_reset, _ = timed(world.batch_reset, lays, reps=0)
   step = lambda s: world.batch_step(s, s.data.ctrl, nstep)
-  state, t_compile, dt = _timed(step, state, reps=reps)
+  state, t_compile, dt = timed(step, state, reps=reps)
   b = world.config.impl
   results.append("world", "physics_compile_s", t_compile, "s", backend=b, num_envs=num_envs,
                  config=cfg)
@@ -69,64 +60,15 @@ def bench_render(world: World, state, renderer: str, num_envs: int, reps: int, c
   from vimajax import render as R
   if renderer == "cpu":
     with R.CpuRenderer(world) as r:
-      _, t_first, dt = _timed(r.render, state, reps=max(1, reps // 4))
+      _, t_first, dt = timed(r.render, state, reps=max(1, reps // 4))
   else:
     wr = R.WarpRenderer(world, num_envs)
     fn = jax.jit(wr.render)
-    _, t_first, dt = _timed(fn, state, reps=reps)
+    _, t_first, dt = timed(fn, state, reps=reps)
   results.append("world", "render_first_call_s", t_first, "s", backend=renderer,
                  num_envs=num_envs, config=cfg)
   results.append("world", "render_frames_per_s", num_envs / dt, "frames/s", backend=renderer,
                  num_envs=num_envs, config=cfg)
-
-
-def profile_render(world: World, state, num_envs: int, reps: int, cfg: dict):
-  """Where a Warp frame's time goes: BVH refit alone, the raw ray cast (RGB + segmentation, RGB
-  only, untextured, face normals, fewer lighting terms), and the full `WarpRenderer.render` (cast
-  + unpacking to uint8 / slot ids).
-  One row per variant, as ms per batch and frames/s."""
-  from mujoco import mjx
-  from vimajax import render as R
-  wr = R.WarpRenderer(world, num_envs)
-  w = world
-
-  def ctx(**kw):
-    base = dict(cam_res=(R.WIDTH, R.HEIGHT), render_rgb=True, render_depth=False, render_seg=True,
-                use_textures=True, use_shadows=False, cam_active=list(R.CAMERAS),
-                enabled_geom_groups=[R.scene.GROUP_STATIC, R.scene.GROUP_OBJECT],
-                background_color=(1.0, 1.0, 1.0, 1.0), enable_specular=False)
-    return mjx.create_render_context(w.m, nworld=num_envs, **(base | kw))
-
-  def model(s):
-    return w.mx.replace(**R.mode_fields(w, w.env_fields(s.layout, s.held_rel), "obs"))
-
-  def refit_only(rc):
-    return lambda st: jax.vmap(lambda s: mjx.refit_bvh(model(s), s.data, rc.pytree()).qpos)(st)
-
-  def cast(rc, seg: bool):
-    def one(s):
-      mx = model(s)
-      d = mjx.refit_bvh(mx, s.data, rc.pytree())
-      out = (mjx.render_with_segmentation if seg else mjx.render)(mx, d, rc.pytree())
-      return out[:-1]
-    return lambda st: jax.vmap(one)(st)
-
-  rc_full, rc_rgb, rc_flat = ctx(), ctx(render_seg=False), ctx(use_textures=False)
-  rc_facet = ctx(enable_vertex_normals=False)  # flat shading: no normal interpolation
-  rc_light = ctx(enable_emission=False, enable_per_light_ambient=False)  # lighting terms
-  variants = {"refit_bvh only": refit_only(rc_full), "cast rgb+seg": cast(rc_full, True),
-              "cast rgb only": cast(rc_rgb, False), "cast rgb+seg untextured": cast(rc_flat, True),
-              "cast rgb+seg face normals": cast(rc_facet, True),
-              "cast rgb+seg no emission/per-light ambient": cast(rc_light, True),
-              "full render (cast + unpack)": wr.render}
-  for name, fn in variants.items():
-    _, _, dt = _timed(jax.jit(fn), state, reps=reps)
-    c = dict(cfg, variant=name)
-    results.append("world", "render_profile_ms", dt * 1e3, "ms", backend="warp",
-                   num_envs=num_envs, config=c)
-    results.append("world", "render_profile_frames_per_s", num_envs / dt, "frames/s",
-                   backend="warp", num_envs=num_envs, config=c)
-  del rc_full, rc_rgb, rc_flat, rc_facet, rc_light, wr
 
 
 def main(backend: str, num_envs: list[int], nstep: int, reps: int, renderer: str, slots: int,

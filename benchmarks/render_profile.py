@@ -1,0 +1,146 @@
+"""Where a Warp frame's time goes (`python -m benchmarks.world --render warp --render-profile`).
+
+Two groups of variants, each one row of ms per batch and frames/s in benchmarks/results.csv:
+
+* Cost split: BVH refit alone; the ray cast with RGB + seg, RGB only, untextured, face normals,
+  fewer lighting terms; the full `WarpRenderer.render` (cast + unpacking to uint8 / slot ids).
+* BVH layout. MuJoCo-Warp builds each world's scene BVH once, when the render context is made,
+  from the model's default pose, and afterwards only refits it. Every slot carries one visual geom
+  per mesh variant (62) and per visual box (5); the hidden ones are parked PARK_Z + 1 m * j above
+  their body. So the tree's topology groups leaves by parking height, and an active geom's
+  ancestors stretch from the table to 50-600 m up. The variants:
+  - "hidden visuals at rest": hidden visual geoms stay at their body (alpha 0, which the ray
+    cast skips) instead of parked, in the frames and in the pose the BVH is built from;
+  - "BVH built from env 0": the context is built from a model whose default pose and per-env
+    fields are env 0's, so the topology is that of a real scene;
+  - both together;
+  - "active geoms only": all envs show env 0's scene and the hidden geoms are left out of the
+    BVH (an upper bound; the baseline for it is the plain cast on the same replicated states).
+  Each variant's frames are checked against the plain cast: `mismatch_px` (RGB or seg differs) is
+  printed and stored in the row's config, so a faster variant that draws something else shows.
+"""
+from __future__ import annotations
+
+import copy
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks import results
+from benchmarks.timing import timed
+from vimajax.world import World
+
+HIDDEN_GROUP = 5  # a geom group the render context does not enable
+
+
+def _write_env(world: World, m, fields: dict, qpos) -> None:
+  """Write one env's (unbatched) fields and pose into host MjModel `m` (as its defaults)."""
+  for k, v in jax.device_get(fields).items():
+    getattr(m, k)[...] = np.asarray(v).reshape(getattr(m, k).shape)
+  m.qpos0[:] = np.asarray(qpos)
+
+
+def _visual_geoms(world: World) -> tuple[np.ndarray, np.ndarray]:
+  """(bool [ngeom] visual object geoms, float [ngeom, 3] their pose at the body when shown)."""
+  ix, ng = world.ix, world.m.ngeom
+  mg, vg = np.asarray(ix.mesh_geom).ravel(), np.asarray(ix.vbox_geom).ravel()
+  vis = np.zeros(ng, bool)
+  vis[mg] = vis[vg] = True
+  rest = np.zeros((ng, 3), np.float32)
+  rest[mg] = np.asarray(world.m.geom_pos[mg] - ix.park_pos[mg])
+  return vis, rest
+
+
+def profile_render(world: World, state, num_envs: int, reps: int, cfg: dict):
+  """Times every variant at `num_envs` (= the batch of `state`) and appends a row each."""
+  from mujoco import mjx
+  from vimajax import render as R
+  w = world
+  wr = R.WarpRenderer(world, num_envs)
+  vis, rest = _visual_geoms(w)
+  vis_j, rest_j = jnp.asarray(vis), jnp.asarray(rest)
+
+  def ctx(mjm=None, **kw):
+    base = dict(cam_res=(R.WIDTH, R.HEIGHT), render_rgb=True, render_depth=False, render_seg=True,
+                use_textures=True, use_shadows=False, cam_active=list(R.CAMERAS),
+                enabled_geom_groups=[R.scene.GROUP_STATIC, R.scene.GROUP_OBJECT],
+                background_color=(1.0, 1.0, 1.0, 1.0), enable_specular=False)
+    return mjx.create_render_context(w.m if mjm is None else mjm, nworld=num_envs, **(base | kw))
+
+  def fields(s, unpark=False):
+    f = R.mode_fields(w, w.env_fields(s.layout, s.held_rel), "obs")
+    if unpark:  # hidden visual geoms at their body instead of parked
+      hidden = vis_j & (f["geom_rgba"][:, 3] == 0)
+      f = dict(f, geom_pos=jnp.where(hidden[:, None], rest_j, f["geom_pos"]))
+    return f
+
+  def refit_only(rc):
+    return lambda st: jax.vmap(
+        lambda s: mjx.refit_bvh(w.mx.replace(**fields(s)), s.data, rc.pytree()).qpos)(st)
+
+  def cast(rc, seg: bool = True, unpark: bool = False):
+    def one(s):
+      mx = w.mx.replace(**fields(s, unpark))
+      d = mjx.refit_bvh(mx, s.data, rc.pytree())
+      if seg:
+        rgb, _, sg, _ = mjx.render_with_segmentation(mx, d, rc.pytree())
+        return rgb, sg
+      return mjx.render(mx, d, rc.pytree())[0], None
+    return lambda st: jax.vmap(one)(st)
+
+  # Models the BVH-layout contexts are built from.
+  batched = lambda x: x.ndim > 0 and x.shape[0] == num_envs
+  s0 = jax.tree.map(lambda x: x[0] if batched(x) else x, state)
+  f0 = jax.device_get(fields(s0))
+  m_rest = copy.deepcopy(w.m)
+  m_rest.geom_pos[vis] = rest[vis]
+  m_env0 = copy.deepcopy(w.m)
+  _write_env(w, m_env0, f0, s0.data.qpos)
+  m_both = copy.deepcopy(w.m)
+  _write_env(w, m_both, jax.device_get(fields(s0, unpark=True)), s0.data.qpos)
+  m_lean = copy.deepcopy(m_env0)
+  m_lean.geom_group[vis & (np.asarray(f0["geom_rgba"])[:, 3] == 0)] = HIDDEN_GROUP
+  replicated = jax.tree.map(lambda x: jnp.broadcast_to(x[:1], x.shape) if batched(x) else x, state)
+
+  rc_full = ctx()
+  rcs = dict(rgb=ctx(render_seg=False), flat=ctx(use_textures=False),
+             facet=ctx(enable_vertex_normals=False),  # flat shading: no normal interpolation
+             light=ctx(enable_emission=False, enable_per_light_ambient=False),
+             rest=ctx(m_rest), env0=ctx(m_env0), both=ctx(m_both), lean=ctx(m_lean))
+  # name -> (fn, states, reference name or None); the reference draws the same frames.
+  variants = {
+      "refit_bvh only": (refit_only(rc_full), state, None),
+      "cast rgb+seg": (cast(rc_full), state, None),
+      "cast rgb only": (cast(rcs["rgb"], seg=False), state, None),
+      "cast rgb+seg untextured": (cast(rcs["flat"]), state, None),
+      "cast rgb+seg face normals": (cast(rcs["facet"]), state, None),
+      "cast rgb+seg no emission/per-light ambient": (cast(rcs["light"]), state, None),
+      "cast rgb+seg hidden visuals at rest": (cast(rcs["rest"], unpark=True), state,
+                                              "cast rgb+seg"),
+      "cast rgb+seg BVH built from env 0": (cast(rcs["env0"]), state, "cast rgb+seg"),
+      "cast rgb+seg at rest + BVH from env 0": (cast(rcs["both"], unpark=True), state,
+                                                "cast rgb+seg"),
+      "cast rgb+seg env 0 everywhere": (cast(rc_full), replicated, None),
+      "cast rgb+seg env 0 everywhere, active geoms only": (cast(rcs["lean"]), replicated,
+                                                           "cast rgb+seg env 0 everywhere"),
+      "full render (cast + unpack)": (wr.render, state, None),
+  }
+  frames = {}
+  for name, (fn, st, ref) in variants.items():
+    out, _, dt = timed(jax.jit(fn), st, reps=reps)
+    c = dict(cfg, variant=name)
+    if name.startswith("cast rgb+seg") and out[1] is not None:
+      frames[name] = (np.asarray(out[0]), np.asarray(out[1]))
+    if ref is not None:
+      (a_rgb, a_seg), (b_rgb, b_seg) = frames[name], frames[ref]
+      px = (a_rgb != b_rgb) | (a_seg != b_seg).any(-1)
+      c["mismatch_px"] = int(px.sum())
+      print(f"  {name}: {c['mismatch_px']} of {px.size} pixels differ from {ref!r}")
+    print(f"  {name}: {dt * 1e3:.2f} ms/batch, {num_envs / dt:.0f} frames/s")
+    results.append("world", "render_profile_ms", dt * 1e3, "ms", backend="warp",
+                   num_envs=num_envs, config=c)
+    results.append("world", "render_profile_frames_per_s", num_envs / dt, "frames/s",
+                   backend="warp", num_envs=num_envs, config=c)
+    del out
+  del rc_full, rcs, wr
