@@ -8,12 +8,13 @@ Two groups of variants, each one row of ms per batch and frames/s in benchmarks/
   from the model's default pose, and afterwards only refits it. Every slot carries one visual geom
   per mesh variant (62) and per visual box (5); the hidden ones are parked PARK_Z + 1 m * j above
   their body. So the tree's topology groups leaves by parking height, and an active geom's
-  ancestors stretch from the table to 50-600 m up. The variants:
+  ancestors stretch from the table to 50-600 m up. (One mesh geom per slot with a per-env mesh id
+  would be the cure, but `geom_dataid` is static metadata of mjx.Model and cannot be batched from
+  JAX.) The variants:
   - "hidden visuals at rest": hidden visual geoms stay at their body (alpha 0, which the ray
     cast skips) instead of parked, in the frames and in the pose the BVH is built from;
   - "BVH built from env 0": the context is built from a model whose default pose and per-env
     fields are env 0's, so the topology is that of a real scene;
-  - both together;
   - "active geoms only": all envs show env 0's scene and the hidden geoms are left out of the
     BVH (an upper bound; the baseline for it is the plain cast on the same replicated states).
   Each variant's frames are checked against the plain cast: `mismatch_px` (RGB or seg differs) is
@@ -97,8 +98,6 @@ def profile_render(world: World, state, num_envs: int, reps: int, cfg: dict):
   m_rest.geom_pos[vis] = rest[vis]
   m_env0 = copy.deepcopy(w.m)
   _write_env(w, m_env0, f0, s0.data.qpos)
-  m_both = copy.deepcopy(w.m)
-  _write_env(w, m_both, jax.device_get(fields(s0, unpark=True)), s0.data.qpos)
   m_lean = copy.deepcopy(m_env0)
   m_lean.geom_group[vis & (np.asarray(f0["geom_rgba"])[:, 3] == 0)] = HIDDEN_GROUP
   replicated = jax.tree.map(lambda x: jnp.broadcast_to(x[:1], x.shape) if batched(x) else x, state)
@@ -107,7 +106,7 @@ def profile_render(world: World, state, num_envs: int, reps: int, cfg: dict):
   rcs = dict(rgb=ctx(render_seg=False), flat=ctx(use_textures=False),
              facet=ctx(enable_vertex_normals=False),  # flat shading: no normal interpolation
              light=ctx(enable_emission=False, enable_per_light_ambient=False),
-             rest=ctx(m_rest), env0=ctx(m_env0), both=ctx(m_both), lean=ctx(m_lean))
+             rest=ctx(m_rest), env0=ctx(m_env0), lean=ctx(m_lean))
   # name -> (fn, states, reference name or None); the reference draws the same frames.
   variants = {
       "refit_bvh only": (refit_only(rc_full), state, None),
@@ -119,8 +118,6 @@ def profile_render(world: World, state, num_envs: int, reps: int, cfg: dict):
       "cast rgb+seg hidden visuals at rest": (cast(rcs["rest"], unpark=True), state,
                                               "cast rgb+seg"),
       "cast rgb+seg BVH built from env 0": (cast(rcs["env0"]), state, "cast rgb+seg"),
-      "cast rgb+seg at rest + BVH from env 0": (cast(rcs["both"], unpark=True), state,
-                                                "cast rgb+seg"),
       "cast rgb+seg env 0 everywhere": (cast(rc_full), replicated, None),
       "cast rgb+seg env 0 everywhere, active geoms only": (cast(rcs["lean"]), replicated,
                                                            "cast rgb+seg env 0 everywhere"),
