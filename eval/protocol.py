@@ -9,7 +9,10 @@ Per level, every task of the level (PARTITIONS, paper order) runs `episodes_per_
 the level's pools, in mixed-task batches of `num_envs` envs through ONE compiled rollout
 (`vimajax.rollout`: policy inference, executor and success checks in one `lax.scan`, no host round
 trip per step; the step limit is oracle_max_steps + 2). Results: per-task success, level means with
-the paper's truncation, and the paper's numbers beside (`eval.tables`).
+the paper's truncation, and the paper's numbers beside (`eval.tables`). Agents are scored with
+the oracle-only goals of tasks 04/05 skipped (VIMA's default); the oracle runs with them included,
+as in data generation, because its first step there moves a conflict distractor whose goal would
+otherwise stay pending (vima-bench 7.4).
 
 Seeds (fixed, disjoint from training): episode e of (level, task), sampling attempt a, uses
 `fold_in(episode_key(task, level, e, seed=EVAL_SEED), a)`. Training data uses the level "train"
@@ -132,9 +135,12 @@ def _set(dst, idx, val):
 
 def run_level(level: str, policy_factory, *, episodes_per_task: int = 200, num_envs: int = 64,
               variant: str | None = None, executor="kinematic", observer=None, prompt_builder=None,
-              tasks=None, seed: int = EVAL_SEED, log=print) -> tuple[dict, dict]:
+              tasks=None, seed: int = EVAL_SEED, log=print,
+              include_oracle_goals: bool = False) -> tuple[dict, dict]:
   """One level -> ({task: cell}, info). policy_factory(taskset) -> Policy; prompt_builder(episodes,
-  taskset, keys) -> PromptObs [B] for policies that need a prompt."""
+  taskset, keys) -> PromptObs [B] for policies that need a prompt. include_oracle_goals: goal
+  updates also test the oracle-only goals (tasks 04/05), as in data generation; the oracle needs it
+  (spec 7.4: with them skipped, a moved conflict distractor's goal is never removed)."""
   t0 = time.time()
   ts, notes = level_taskset(level, tasks, variant)
   policy = policy_factory(ts)
@@ -143,7 +149,7 @@ def run_level(level: str, policy_factory, *, episodes_per_task: int = 200, num_e
   jobs, eps, keys, ok, attempt = _sample_level(ts, sampler, ts.names, episodes_per_task, num_envs,
                                                seed)
   t_sample = time.time() - t0
-  run = ro.make_rollout(ts, policy, ex, observer=observer)
+  run = ro.make_rollout(ts, policy, ex, observer=observer, include_oracle_goals=include_oracle_goals)
   n = len(jobs)
   succ, steps, trunc = np.zeros(n, bool), np.zeros(n, np.int32), np.zeros(n, bool)
   for s in range(0, n, num_envs):
@@ -166,7 +172,7 @@ def run_level(level: str, policy_factory, *, episodes_per_task: int = 200, num_e
     if notes:
       cells[name]["variant"] = notes[name]
   info = dict(wall_s=time.time() - t0, sample_s=t_sample, max_steps=ts.max_steps,
-              num_envs=num_envs, tasks=list(ts.names))
+              num_envs=num_envs, tasks=list(ts.names), include_oracle_goals=include_oracle_goals)
   log(f"{level}: {', '.join(f'{k} {tables.truncate1(tables.rate(c)):.1f}' for k, c in cells.items())}"
       f" | mean {tables.level_mean(tables.rate(c) for c in cells.values()):.1f} "
       f"({info['wall_s']:.1f} s)")
@@ -208,7 +214,7 @@ def evaluate(levels, policy: str = "oracle", checkpoint: str | None = None, *,
     results[level], infos[level] = run_level(
         level, factory, episodes_per_task=episodes_per_task, num_envs=num_envs, variant=variant,
         executor=ex, observer=observer, prompt_builder=prompt_builder, tasks=tasks, seed=seed,
-        log=log)
+        log=log, include_oracle_goals=name == "oracle")
   meta = dict(policy=name, checkpoint=checkpoint, variant=variant, executor=executor,
               episodes_per_task=episodes_per_task, num_envs=num_envs, seed=seed,
               wall_s=time.time() - t0, levels=infos, device=str(jax.devices()[0]),

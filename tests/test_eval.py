@@ -174,6 +174,23 @@ def test_tiny_oracle_protocol_run(tmp_path):
   assert js["meta"]["policy"] == "oracle" and js["meta"]["episodes_per_task"] == 4
 
 
+def test_oracle_protocol_needs_oracle_goals_on_rearrange():
+  """Tasks 04/05 with conflict distractors: the protocol drives the oracle with the oracle-only
+  goals included (all succeed); with them skipped the conflict goal stays pending and the oracle
+  repeats it until the step limit (the H100 protocol run of 2026-12-14 scored 83% / 73%)."""
+  tasks = ["rearrange", "rearrange_then_restore"]
+  factory = lambda ts: protocol.pol.oracle_policy(ts)
+  runs = {inc: protocol.run_level("L1", factory, episodes_per_task=8, num_envs=16, tasks=tasks,
+                                  executor="kinematic", include_oracle_goals=inc)[0]
+          for inc in (True, False)}
+  for name in tasks:
+    assert runs[True][name]["success"] == 8, (name, runs[True][name])
+  assert sum(runs[False][n]["success"] for n in tasks) < 16, runs[False]  # conflicts were sampled
+  s = protocol.evaluate("L1", "oracle", episodes_per_task=1, num_envs=2, tasks=tasks[:1],
+                        executor="kinematic")
+  assert s["meta"]["levels"]["L1"]["include_oracle_goals"]
+
+
 def test_load_checkpoint_roundtrip(tmp_path):
   """A train.bc-style workdir (config.json + orbax checkpoints/latest) loads into model + params."""
   from train.configs import base
