@@ -17,6 +17,8 @@ export MJX_WARP_ENABLED=true PYTHONUNBUFFERED=1
 export MUJOCO_GL=${MUJOCO_GL:-$(python3 -c "import ctypes.util as u; print('egl' if u.find_library('EGL') else 'osmesa' if u.find_library('OSMesa') else 'disable')")}
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.6}  # room for Warp's own buffers
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
+# VIMAJAX_GRAPH_MODE (auto|warp|jax|none), if set, is the CUDA-graph capture mode of every World
+# built without an explicit one (vimajax/world.py): pick it with the primprobe stage.
 
 stage_env() {
   nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
@@ -30,7 +32,19 @@ stage_world() {
 stage_worldjax() { python3 -m benchmarks.world --backend jax --num-envs "${WORLDJAX_ENVS:-1024,4096}" --render none; }
 stage_prim() {
   python3 -m benchmarks.primitives --backend warp --num-envs "${PRIM_ENVS:-4096}" \
-    --trials "${PRIM_TRIALS:-1000}" --max-seconds "${PRIM_SECONDS:-150}"
+    --trials "${PRIM_TRIALS:-1000}" --max-seconds "${PRIM_SECONDS:-150}" \
+    --mode "${PRIM_MODE:-stream}" --graph-mode "${PRIM_GRAPH:-auto}"
+}
+# The stream runner on the H100 (2026-12-14) did not finish 21,000 trials in 100 s, against ~1 s
+# per 200-step lockstep batch: time a short stream under each CUDA-graph capture mode (Warp's
+# default re-captures whenever the buffer addresses change), then one lockstep type.
+stage_primprobe() {
+  for g in ${PROBE_GRAPHS:-none jax warp}; do
+    timeout -k 5 "${PROBE_LIMIT:-75}" python3 -m benchmarks.primitives --backend warp \
+      --num-envs "${PRIM_ENVS:-4096}" --trials "${PROBE_TRIALS:-200}" --max-seconds 60 --graph-mode "$g"
+  done
+  timeout -k 5 "${PROBE_LIMIT:-75}" python3 -m benchmarks.primitives --backend warp \
+    --num-envs "${PRIM_ENVS:-4096}" --trials 4096 --types block --mode lockstep --max-seconds 60
 }
 stage_model() {
   python3 -m benchmarks.model --sizes "${MODEL_SIZES:-20M,92M,200M}" --batch 128 --max-seconds "${MODEL_SECONDS:-120}"
@@ -45,7 +59,7 @@ stage_gen() {
 }
 stage_oracles() {
   python3 -m benchmarks.oracles --seeds "${ORACLE_SEEDS:-1000}" --num-envs "${ORACLE_ENVS:-4096}" \
-    --out "$ART/oracles.md" --json "$ART/oracles.json"
+    --out "$ART/oracles.md" --json "$ART/oracles.json" ${ORACLE_TASKS:+--tasks "$ORACLE_TASKS"}
 }
 stage_eval() {
   python3 -m benchmarks.eval --part "${EVAL_PARTS:-oracle,agent}" --size 20M \
@@ -53,7 +67,7 @@ stage_eval() {
     --json "$ART/eval.json"
 }
 
-declare -A LIMIT=([env]=60 [world]=240 [worldjax]=150 [prim]=200 [model]=150 [train]=180 [gen]=280 [oracles]=300 [eval]=300)
+declare -A LIMIT=([env]=60 [world]=240 [worldjax]=150 [prim]=200 [primprobe]=320 [model]=150 [train]=180 [gen]=280 [oracles]=300 [eval]=300)
 
 pack() {
   cp benchmarks/results.csv "$OUT/results.csv" 2>/dev/null
@@ -62,7 +76,7 @@ pack() {
 
 for s in "$@"; do
   if ! declare -F "stage_$s" >/dev/null; then
-    echo "unknown stage $s; valid: env world worldjax prim model train gen oracles eval" | tee -a "$OUT/log.txt"; continue
+    echo "unknown stage $s; valid: env world worldjax prim primprobe model train gen oracles eval" | tee -a "$OUT/log.txt"; continue
   fi
   lim_var="LIMIT_$s"; lim=${!lim_var:-${LIMIT[$s]:-300}}
   echo "=== $s (limit ${lim}s) $(date -u +%T)" | tee -a "$OUT/log.txt"

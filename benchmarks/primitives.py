@@ -29,7 +29,7 @@ from benchmarks import results
 from vimajax import layout as L
 from vimajax import primitives as P
 from vimajax.assets import encyclopedia as E
-from vimajax.world import World, WorldConfig
+from vimajax.world import GRAPH_MODES, World, WorldConfig
 
 BACKENDS = ("jax", "warp")
 POS_TOL, YAW_TOL = 0.01, np.deg2rad(5.0)
@@ -106,7 +106,8 @@ def _outcome(name, pos, quat, info, xy1, yaw1, batch_of):
 
 
 def run(backend: str, num_envs: int, num_trials: int, types: list[str], seed: int = 0,
-        max_seconds: float = float("inf"), mode: str = "stream", refill_every: int = 8) -> dict:
+        max_seconds: float = float("inf"), mode: str = "stream", refill_every: int = 8,
+        graph_mode: str = "auto") -> dict:
   """Runs the trials; appends rows; returns {type: success fraction} for the types run.
 
   The trials of type t are batches b = 0, num_envs, ... of `trials(fold_in(fold_in(key(seed), t),
@@ -115,7 +116,10 @@ def run(backend: str, num_envs: int, num_trials: int, types: list[str], seed: in
   past --max-seconds. "stream": the trials of ALL types, in a fixed shuffled order, through
   `primitive_stream.stream_run` with num_envs slots (a slot takes the next trial when its
   primitive ends): one compiled call, run twice (the first timed apart as the warm-up); the
-  throughput is for the mixed stream (rows "(all types)"). `refill_every`: stream refill period."""
+  throughput is for the mixed stream (rows "(all types)"); when the warm-up call alone used more
+  than half of --max-seconds, its outputs and time are the measurement (config timed_call
+  "first"). `refill_every`: stream refill period. `graph_mode`: WorldConfig.graph_mode (who
+  captures the Warp kernels' CUDA graphs)."""
   if backend not in BACKENDS:
     raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
   if mode not in ("lockstep", "stream"):
@@ -125,8 +129,9 @@ def run(backend: str, num_envs: int, num_trials: int, types: list[str], seed: in
   if bad:
     raise ValueError(f"unknown object types {bad}; valid: {', '.join(default_types())}")
   t_begin = time.perf_counter()
-  world = World(WorldConfig(impl=backend, num_envs=num_envs))
-  cfg = dict(trials=num_trials, seed=seed, max_steps=P.PrimitiveConfig().max_steps, mode=mode)
+  world = World(WorldConfig(impl=backend, num_envs=num_envs, graph_mode=graph_mode))
+  cfg = dict(trials=num_trials, seed=seed, max_steps=P.PrimitiveConfig().max_steps, mode=mode,
+             graph_mode=graph_mode)
   row = lambda metric, value, unit, c: results.append(
       "primitives", metric, value, unit, backend=backend, num_envs=num_envs, config=c)
   batch = lambda t, b: trials(jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), t),
@@ -201,9 +206,13 @@ def _stream(world, cfg, row, batch, names, types, num_envs, num_trials, t_begin,
   t0 = time.perf_counter()
   compiled = prim.lower(lay, act).compile()
   row("compile pick_place stream", time.perf_counter() - t0, "s", cfg)
-  _, first = _timed_call(compiled, (lay, act))
+  out, first = _timed_call(compiled, (lay, act))
   row("first pick_place stream", first, "s", cfg)
-  ((pos, quat), info), secs = _timed_call(compiled, (lay, act))
+  print(f"[primitives] first stream call: {first:.1f} s for {total} trials")
+  if time.perf_counter() - t_begin + first > max_seconds:
+    (((pos, quat), info), secs), cfg = (out, first), dict(cfg, timed_call="first")
+  else:
+    ((pos, quat), info), secs = _timed_call(compiled, (lay, act))
   back = np.argsort(order)  # stream order -> trial order (types in blocks of num_trials)
   pos, quat, info = jax.tree.map(lambda x: np.asarray(x)[back], jax.device_get((pos, quat, info)))
   rates, all_ok, all_steps = {}, [], []
@@ -234,9 +243,12 @@ def main():
                  help="lockstep: batches of --num-envs (batch_run); stream: all types' trials, mixed, "
                  "through --num-envs slots (primitive_stream.stream_run)")
   p.add_argument("--refill-every", type=int, default=8, help="stream: refill period (steps)")
+  p.add_argument("--graph-mode", default="auto", help="MJX-Warp CUDA graph capture: " +
+                 "|".join(GRAPH_MODES))
   a = p.parse_args()
   types = [t.strip() for t in a.types.split(",") if t.strip()] or default_types()
-  run(a.backend, a.num_envs, a.trials, types, a.seed, a.max_seconds, a.mode, a.refill_every)
+  run(a.backend, a.num_envs, a.trials, types, a.seed, a.max_seconds, a.mode, a.refill_every,
+      a.graph_mode)
 
 
 if __name__ == "__main__":

@@ -176,6 +176,27 @@ def test_attach_refuses_fixed_and_empty_slots(world, fns):
 def test_bad_impl_raises():
   with pytest.raises(WorldError, match="valid: jax, warp"):
     World(WorldConfig(impl="cuda"))
+  with pytest.raises(WorldError, match="valid: auto, warp, jax, none"):
+    World(WorldConfig(impl="warp", graph_mode="cuda"))
+
+
+def test_graph_modes_map_to_warp():
+  import warp as wp
+  from vimajax.world import GRAPH_MODES, _graph_mode
+  assert _graph_mode("auto") is None
+  assert [_graph_mode(g) for g in GRAPH_MODES[1:]] == [
+      wp.JaxCallableGraphMode.WARP, wp.JaxCallableGraphMode.JAX, wp.JaxCallableGraphMode.NONE]
+
+
+def test_graph_mode_from_environment(monkeypatch):
+  import warp as wp
+  from vimajax.world import _graph_mode
+  monkeypatch.setenv("VIMAJAX_GRAPH_MODE", "none")
+  assert _graph_mode("auto") == wp.JaxCallableGraphMode.NONE
+  assert _graph_mode("jax") == wp.JaxCallableGraphMode.JAX  # an explicit mode wins
+  monkeypatch.setenv("VIMAJAX_GRAPH_MODE", "fast")
+  with pytest.raises(WorldError, match="valid: auto, warp, jax, none"):
+    _graph_mode("auto")
 
 
 def test_warp_batch_larger_than_num_envs_raises():

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 
 import jax
 import jax.numpy as jnp
@@ -43,6 +44,11 @@ class WorldConfig:
   num_envs: int = 1  # warp only: worlds per batch (render context and contact buffers)
   naconmax_per_env: int = 160  # warp only: contact buffer = this x num_envs
   njmax_per_env: int = 768  # warp only: constraint rows per world
+  # warp only: who captures CUDA graphs of the Warp kernels (GRAPH_MODES). "auto": the environment
+  # variable VIMAJAX_GRAPH_MODE if set, else MJX's default (Warp on a GPU: one graph per distinct
+  # set of buffer addresses; JAX on the CPU). "none" launches the kernels one by one; "jax" lets
+  # XLA capture them in its own command buffers.
+  graph_mode: str = "auto"
 
 
 @struct.dataclass
@@ -71,12 +77,29 @@ def _quat_conj(q):
   return q * jnp.array([1.0, -1.0, -1.0, -1.0])
 
 
+GRAPH_MODES = ("auto", "warp", "jax", "none")
+
+
+def _graph_mode(name: str):
+  """WorldConfig.graph_mode (checked by World) -> mjx's GraphMode (None: MJX's default)."""
+  if name == "auto":
+    name = os.environ.get("VIMAJAX_GRAPH_MODE", "auto")
+    if name not in GRAPH_MODES:
+      raise WorldError(f"unknown VIMAJAX_GRAPH_MODE {name!r}; valid: {', '.join(GRAPH_MODES)}")
+  if name == "auto":
+    return None
+  import warp as wp
+  return getattr(wp.JaxCallableGraphMode, name.upper())
+
+
 class World:
   """The batched heterogeneous VIMA tabletop. Construct once (host work), then jit its methods."""
 
   def __init__(self, config: WorldConfig = WorldConfig()):
     if config.impl not in IMPLS:
       raise WorldError(f"unknown impl {config.impl!r}; valid: {', '.join(IMPLS)}")
+    if config.graph_mode not in GRAPH_MODES:
+      raise WorldError(f"unknown graph_mode {config.graph_mode!r}; valid: {', '.join(GRAPH_MODES)}")
     self.config = config
     self.m, self.ix = scene.build(config.num_slots, config.with_arm, config.max_contact_points,
                                   config.max_geom_pairs)
@@ -84,7 +107,7 @@ class World:
       self.mx = mjx.put_model(self.m, impl="jax")
       self._d0 = mjx.make_data(self.mx)
     else:
-      self.mx = mjx.put_model(self.m, impl="warp")
+      self.mx = mjx.put_model(self.m, impl="warp", graph_mode=_graph_mode(config.graph_mode))
       self._d0 = mjx.make_data(self.m, impl="warp",
                                naconmax=config.naconmax_per_env * config.num_envs,
                                njmax=config.njmax_per_env)
