@@ -22,11 +22,15 @@ def first_pending_block(episode, state):
   return g.obj[i]
 
 
-def push_is_clean(episode, obj_pos, obj_quat, slot, target, pending_slots, num_sub: int = 4):
+def push_is_clean(episode, obj_pos, obj_quat, slot, target, pending_slots, num_sub: int = 4,
+                  clearance: float = 0.0):
   """Whether pushing block `slot` to `target` keeps every rule, as the kinematic push model
   predicts: it carries no other pending swept block (`pending_slots` bool [S]; carried blocks
   would later enter the zone together), no swept block meets the line, no distractor reaches the
-  zone and no other swept block ends entirely in the zone. bool []."""
+  zone and no other swept block ends entirely in the zone. With `clearance` > 0 the block must
+  also end at least that far (centre to centre, xy) from every other movable object: the model
+  does not push blocks with blocks, and in physics a block driven into one already placed shoves
+  it on (task 12 lost 1.8% of its episodes to a placed block shoved onto the line). bool []."""
   movable = episode.layout.active & ~episode.layout.fixed
   hits = push_hits(obj_pos, movable, obj_pos[slot, :2], target)
   slots = jnp.arange(movable.shape[0])
@@ -43,17 +47,21 @@ def push_is_clean(episode, obj_pos, obj_quat, slot, target, pending_slots, num_s
   was_in = all_in_zone(obj_pos[SWEPT], qf[SWEPT], zone)
   now_in = all_in_zone(final[SWEPT], qf[SWEPT], zone)
   extra = jnp.any(now_in & ~was_in & act[SWEPT] & (jnp.asarray(SWEPT) != slot))
-  return ~(carries | line_hit | dis_in | extra)
+  gap = jnp.linalg.norm(final[:, :2] - final[slot, :2], axis=-1)
+  crowded = jnp.any((gap < clearance) & movable & (slots != slot))
+  return ~(carries | line_hit | dis_in | extra | crowded)
 
 
-def choose_push(episode, state, obj_pos, obj_quat, candidates_fn, avoid_collateral: bool):
+def choose_push(episode, state, obj_pos, obj_quat, candidates_fn, avoid_collateral: bool,
+                clearance: float = 0.0):
   """The block the oracle pushes and its push target.
 
   candidates_fn: block xy [2] -> (targets [K, 2], priority [], VIMA's push target [2]).
   Without `avoid_collateral` this is VIMA's oracle: the first pending goal's block to its target.
   With it (deviation), blocks are ranked by priority (higher first; e.g. the router's phase, so a
   block on its way is finished first) and then goal order, and the first (block, target) whose
-  push `push_is_clean` is taken; if none is clean, VIMA's choice. Returns (slot [], target [2]).
+  push `push_is_clean` (with `clearance`) is taken; if none is clean, VIMA's choice. Returns
+  (slot [], target [2]).
   """
   g = episode.goals
   first = first_pending_block(episode, state)
@@ -65,8 +73,8 @@ def choose_push(episode, state, obj_pos, obj_quat, candidates_fn, avoid_collater
   def per_goal(i):
     s = g.obj[i]
     targets, prio, _ = candidates_fn(obj_pos[s, :2])
-    clean = jax.vmap(lambda t: push_is_clean(episode, obj_pos, obj_quat, s, t,
-                                             pending_slots))(targets)
+    clean = jax.vmap(lambda t: push_is_clean(episode, obj_pos, obj_quat, s, t, pending_slots,
+                                             clearance=clearance))(targets)
     return targets, prio, clean
 
   targets, prio, clean = jax.vmap(per_goal)(jnp.arange(g.obj.shape[0]))  # [G,K,2], [G], [G,K]
@@ -85,9 +93,10 @@ def to_action(start_xy, target_xy) -> base.Action:
   return base.clip_action(base.Action(*push_action(start_xy, target_xy)))
 
 
-def make_oracle(candidates, avoid_collateral: bool = True):
+def make_oracle(candidates, avoid_collateral: bool = True, clearance: float = 0.0):
   """A sweep task's oracle: candidates(episode) -> candidates_fn of `choose_push`."""
   def oracle(key, episode, state, obj_pos, obj_quat) -> base.Action:
-    s, t = choose_push(episode, state, obj_pos, obj_quat, candidates(episode), avoid_collateral)
+    s, t = choose_push(episode, state, obj_pos, obj_quat, candidates(episode), avoid_collateral,
+                       clearance)
     return to_action(obj_pos[s, :2], t)
   return oracle

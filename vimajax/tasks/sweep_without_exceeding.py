@@ -11,7 +11,8 @@ Oracle (7.12): push the block of the first pending goal from its centre to the z
 (x = ((x_c + 0.02) + 0.545) / 2 + 0.015, y = 0), identity rotations (`oracle_vima`). The registry
 `oracle` deviates to reach 100% on the kinematic model: it aims past the zone centre by the
 distance the carried block stops short, and takes the first pending block whose push is clean
-(`sweep_oracle.choose_push`).
+(`sweep_oracle.choose_push`): among six targets (the centre, y +-4 cm and +-8 cm, x +2 cm), one
+where the block ends >= CLEARANCE from every other block.
 
 Deviations shared with task 13: see `sweeps.SweepConfig` (pile spacing, distractors clear of the
 zone).
@@ -56,12 +57,16 @@ def _candidates(episode):
     # so it ends there (VIMA's target leaves it short, off the zone when the line is far back).
     d = vima - xy
     d = d / jnp.maximum(jnp.linalg.norm(d), 1e-9)
-    aims = jnp.array([[0.0, 0.0], [0.0, 0.04], [0.0, -0.04], [0.02, 0.0]]) + vima
+    aims = jnp.array([[0.0, 0.0], [0.0, 0.04], [0.0, -0.04], [0.02, 0.0], [0.0, 0.08],
+                      [0.0, -0.08]]) + vima
     return aims + sweeps.CARRY_SHORT * d, jnp.float32(0.0), vima
   return candidates
 
 
-oracle = sweep_oracle.make_oracle(_candidates, True)  # deviation: a block with a clean push first
+# Deviation: a block with a clean push first, ending >= CLEARANCE from every other block (two
+# small-block widths: in physics a block pushed into a placed one shoves it on, onto the line).
+CLEARANCE = 0.06
+oracle = sweep_oracle.make_oracle(_candidates, True, CLEARANCE)
 oracle_vima = sweep_oracle.make_oracle(_candidates, False)  # VIMA's: the first pending goal's block
 
 
