@@ -29,8 +29,10 @@ benchmarks/results.csv (`benchmarks.results.append`) as each size finishes.
 from __future__ import annotations
 
 import argparse
+import collections
 import math
 import os
+import re
 import sys
 import time
 
@@ -106,6 +108,32 @@ def jaxpr_matmul_flops(jaxpr) -> int:
       mult = eqn.params.get("length", 1) if name == "scan" else 1
       total += mult * sum(jaxpr_matmul_flops(j) for j in _sub_jaxprs(eqn.params))
   return total
+
+
+def matmul_flops_by_module(jaxpr, depth: int = 3) -> dict:
+  """{(module path cut to `depth` names, "fwd" | "bwd"): matmul FLOPs}, counted as
+  `jaxpr_matmul_flops` does; the path comes from each dot's name stack (transforms stripped),
+  "bwd" marks dots under a transpose."""
+  out = collections.Counter()
+
+  def walk(jx, mult):
+    for eqn in jx.eqns:
+      name = eqn.primitive.name
+      if name in ("dot_general", "conv_general_dilated"):
+        stack = str(eqn.source_info.name_stack)
+        path = re.sub(r"\w+\(", "", stack).replace(")", "")
+        key = "/".join([p for p in path.split("/") if p][:depth])
+        flops = _dot_flops(eqn) if name == "dot_general" else _conv_flops(eqn)
+        out[(key, "bwd" if "transpose(" in stack else "fwd")] += mult * flops
+      elif name == "cond":
+        walk(max((b.jaxpr for b in eqn.params["branches"]), key=jaxpr_matmul_flops), mult)
+      else:
+        m = eqn.params.get("length", 1) if name == "scan" else 1
+        for j in _sub_jaxprs(eqn.params):
+          walk(j, mult * m)
+
+  walk(jaxpr, 1)
+  return dict(out)
 
 
 def matmul_flops(fn, *args) -> int:
@@ -237,6 +265,10 @@ def bench(model_name, size, args, lm, lm_params, lm_label, budget_s) -> dict:
   t0 = time.perf_counter()
   traced = jax.jit(grad_fn).trace(params, batch, key)
   flops = jaxpr_matmul_flops(traced.jaxpr.jaxpr)
+  if args.flops_by_module:
+    by = matmul_flops_by_module(traced.jaxpr.jaxpr)
+    for (path, d), v in sorted(by.items(), key=lambda kv: -kv[1])[:args.flops_by_module]:
+      print(f"  {v / 1e12:7.2f} TFLOP {100 * v / flops:5.1f}% {d} {path}", flush=True)
   compiled = traced.lower().compile()
   compile_s = time.perf_counter() - t0  # trace + lower + compile
   flops_xla = xla_flops(compiled)
@@ -282,6 +314,8 @@ def main(argv=None) -> int:
   ap.add_argument("--lm", default="minilm-random", choices=["minilm-random", "minilm", "t5", "tiny"])
   ap.add_argument("--lm-path", default=None, help="local HF folder (default: the minilm package)")
   ap.add_argument("--quick", action="store_true", help="tiny widths (CPU smoke check)")
+  ap.add_argument("--flops-by-module", type=int, default=0, metavar="K",
+                  help="print the K modules with the most matmul FLOPs (forward / backward)")
   ap.add_argument("--warmup", type=int, default=2)
   ap.add_argument("--iters", type=int, default=20, help="timed steps at most")
   ap.add_argument("--results", default=RESULTS, help="CSV the rows are appended to")

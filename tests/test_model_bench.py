@@ -41,6 +41,23 @@ def test_batched_einsum_conv_nested_jit_and_scan():
   assert bm.matmul_flops(scanned, jnp.ones((3, 16))) == 6 * 2 * 3 * 16 * 16
 
 
+def test_flops_by_module_splits_modules_and_directions():
+  class Two(nn.Module):
+    @nn.compact
+    def __call__(self, x):
+      return nn.Dense(32, use_bias=False, name="b")(nn.Dense(16, use_bias=False, name="a")(x))
+
+  m, x = Two(), jnp.ones((4, 8))
+  p = m.init(jax.random.key(0), x)
+  loss = lambda p, x: jnp.sum(m.apply(p, x))
+  jx = jax.make_jaxpr(jax.grad(loss))(p, x).jaxpr
+  by = bm.matmul_flops_by_module(jx, depth=2)
+  fa, fb = 2 * 4 * 8 * 16, 2 * 4 * 16 * 32
+  assert by[("Two/a", "fwd")] == fa and by[("Two/b", "fwd")] == fb
+  assert by[("Two/a", "bwd")] == fa and by[("Two/b", "bwd")] == 2 * fb  # dW; dx only for b
+  assert sum(by.values()) == bm.jaxpr_matmul_flops(jx)
+
+
 def test_dce_drops_unused_matmuls():
   from benchmarks.train import dce_matmul_flops
   x = jnp.ones((8, 8))
