@@ -14,7 +14,7 @@ mkdir -p "$OUT" "$ART"
 export MJX_WARP_ENABLED=true PYTHONUNBUFFERED=1
 # egl where libEGL exists, else osmesa, else classic GL off (vimajax/headless.py): the GPU host has
 # no libEGL, and import mujoco fails with MUJOCO_GL=egl there. Warp rendering needs no GL.
-export MUJOCO_GL=${MUJOCO_GL:-$(python3 -c "import ctypes.util as u; print('egl' if u.find_library('EGL') else 'osmesa' if u.find_library('OSMesa') else 'disable')")}
+export MUJOCO_GL=${MUJOCO_GL:-$(python3 vimajax/headless.py)}
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.6}  # room for Warp's own buffers
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
 # VIMAJAX_GRAPH_MODE (auto|warp|jax|none), if set, is the CUDA-graph capture mode of every World
@@ -36,8 +36,8 @@ stage_prim() {
     --mode "${PRIM_MODE:-stream}" --graph-mode "${PRIM_GRAPH:-auto}"
 }
 # The stream runner on the H100 (2026-12-14) did not finish 21,000 trials in 100 s, against ~1 s
-# per 200-step lockstep batch: time a short stream under each CUDA-graph capture mode (Warp's
-# default re-captures whenever the buffer addresses change), then one lockstep type.
+# per 200-step lockstep batch: time a short stream under each CUDA-graph capture mode (suspect:
+# Warp's default captures anew whenever the buffer addresses change), then one lockstep type.
 stage_primprobe() {
   for g in ${PROBE_GRAPHS:-none jax warp}; do
     timeout -k 5 "${PROBE_LIMIT:-75}" python3 -m benchmarks.primitives --backend warp \

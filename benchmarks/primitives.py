@@ -116,8 +116,8 @@ def run(backend: str, num_envs: int, num_trials: int, types: list[str], seed: in
   past --max-seconds. "stream": the trials of ALL types, in a fixed shuffled order, through
   `primitive_stream.stream_run` with num_envs slots (a slot takes the next trial when its
   primitive ends): one compiled call, run twice (the first timed apart as the warm-up); the
-  throughput is for the mixed stream (rows "(all types)"); when the warm-up call alone used more
-  than half of --max-seconds, its outputs and time are the measurement (config timed_call
+  throughput is for the mixed stream (rows "(all types)"); when a second call would end past
+  --max-seconds, the warm-up call's outputs and time are the measurement (config timed_call
   "first"). `refill_every`: stream refill period. `graph_mode`: WorldConfig.graph_mode (who
   captures the Warp kernels' CUDA graphs)."""
   if backend not in BACKENDS:

@@ -35,7 +35,7 @@ from vimajax.world import World
 HIDDEN_GROUP = 5  # a geom group the render context does not enable
 
 
-def _write_env(world: World, m, fields: dict, qpos) -> None:
+def _write_env(m, fields: dict, qpos) -> None:
   """Write one env's (unbatched) fields and pose into host MjModel `m` (as its defaults)."""
   for k, v in jax.device_get(fields).items():
     getattr(m, k)[...] = np.asarray(v).reshape(getattr(m, k).shape)
@@ -97,7 +97,7 @@ def profile_render(world: World, state, num_envs: int, reps: int, cfg: dict):
   m_rest = copy.deepcopy(w.m)
   m_rest.geom_pos[vis] = rest[vis]
   m_env0 = copy.deepcopy(w.m)
-  _write_env(w, m_env0, f0, s0.data.qpos)
+  _write_env(m_env0, f0, s0.data.qpos)
   m_lean = copy.deepcopy(m_env0)
   m_lean.geom_group[vis & (np.asarray(f0["geom_rgba"])[:, 3] == 0)] = HIDDEN_GROUP
   replicated = jax.tree.map(lambda x: jnp.broadcast_to(x[:1], x.shape) if batched(x) else x, state)

@@ -46,7 +46,7 @@ LOG=$OUT/real_run.log
 PHASE_FILE=$WORK/phases.tsv
 export PYTHONUNBUFFERED=1 MJX_WARP_ENABLED=${MJX_WARP_ENABLED:-true}
 # egl where libEGL exists; the GPU host has none, and import mujoco fails with MUJOCO_GL=egl there
-export MUJOCO_GL=${MUJOCO_GL:-$(python3 -c "import ctypes.util as u; print('egl' if u.find_library('EGL') else 'osmesa' if u.find_library('OSMesa') else 'disable')")}
+export MUJOCO_GL=${MUJOCO_GL:-$(python3 vimajax/headless.py)}
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.6}  # room for Warp
 

@@ -11,9 +11,9 @@ import os
 
 
 def default_gl() -> str:
-  """Sets MUJOCO_GL, unless already set: "egl" where libEGL is found, else "osmesa" where libOSMesa
+  """Sets MUJOCO_GL, unless already set (an empty value counts as unset): "egl" where libEGL is found, else "osmesa" where libOSMesa
   is, else "disable" (no classic renderer). Returns the value in effect."""
-  if "MUJOCO_GL" not in os.environ:
+  if not os.environ.get("MUJOCO_GL"):
     if ctypes.util.find_library("EGL"):
       os.environ["MUJOCO_GL"] = "egl"
     elif ctypes.util.find_library("OSMesa"):
@@ -21,3 +21,7 @@ def default_gl() -> str:
     else:
       os.environ["MUJOCO_GL"] = "disable"
   return os.environ["MUJOCO_GL"]
+
+
+if __name__ == "__main__":  # for shell scripts: `export MUJOCO_GL=$(python3 vimajax/headless.py)`
+  print(default_gl())
