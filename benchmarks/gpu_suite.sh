@@ -30,21 +30,27 @@ stage_world() {
     ${RENDER_PROFILE:+--render-profile}
 }
 stage_worldjax() { python3 -m benchmarks.world --backend jax --num-envs "${WORLDJAX_ENVS:-1024,4096}" --render none; }
+# After primprobe, PRIM_MODE and PRIM_GRAPH default to its pick (/tmp/prim_choice).
 stage_prim() {
+  read -r pick_graph pick_mode < <(cat /tmp/prim_choice 2>/dev/null || echo "auto stream")
   python3 -m benchmarks.primitives --backend warp --num-envs "${PRIM_ENVS:-4096}" \
     --trials "${PRIM_TRIALS:-1000}" --max-seconds "${PRIM_SECONDS:-150}" \
-    --mode "${PRIM_MODE:-stream}" --graph-mode "${PRIM_GRAPH:-auto}"
+    --mode "${PRIM_MODE:-$pick_mode}" --graph-mode "${PRIM_GRAPH:-$pick_graph}"
 }
 # The stream runner on the H100 (2026-12-14) did not finish 21,000 trials in 100 s, against ~1 s
 # per 200-step lockstep batch: time a short stream under each CUDA-graph capture mode (suspect:
 # Warp's default captures anew whenever the buffer addresses change), then one lockstep type.
+# The fastest stream probe's graph mode (else lockstep) goes to /tmp/prim_choice, and the later
+# stages of this call use it (VIMAJAX_GRAPH_MODE, PRIM_MODE / PRIM_GRAPH) unless those are set.
 stage_primprobe() {
+  local since; since=$(wc -l < benchmarks/results.csv)
   for g in ${PROBE_GRAPHS:-none jax warp}; do
     timeout -k 5 "${PROBE_LIMIT:-75}" python3 -m benchmarks.primitives --backend warp \
       --num-envs "${PRIM_ENVS:-4096}" --trials "${PROBE_TRIALS:-200}" --max-seconds 60 --graph-mode "$g"
   done
   timeout -k 5 "${PROBE_LIMIT:-75}" python3 -m benchmarks.primitives --backend warp \
     --num-envs "${PRIM_ENVS:-4096}" --trials 4096 --types block --mode lockstep --max-seconds 60
+  python3 -m benchmarks.pick_graph_mode --since "$since" | tee /tmp/prim_choice
 }
 stage_model() {
   python3 -m benchmarks.model --sizes "${MODEL_SIZES:-20M,92M,200M}" --batch 128 --max-seconds "${MODEL_SECONDS:-120}"
@@ -77,6 +83,10 @@ pack() {
 for s in "$@"; do
   if ! declare -F "stage_$s" >/dev/null; then
     echo "unknown stage $s; valid: env world worldjax prim primprobe model train gen oracles eval" | tee -a "$OUT/log.txt"; continue
+  fi
+  if [ -z "${VIMAJAX_GRAPH_MODE:-}" ] && [ -s /tmp/prim_choice ]; then
+    read -r picked _ < /tmp/prim_choice
+    [ "$picked" != auto ] && export VIMAJAX_GRAPH_MODE=$picked && echo "graph mode $picked (primprobe)"
   fi
   lim_var="LIMIT_$s"; lim=${!lim_var:-${LIMIT[$s]:-300}}
   echo "=== $s (limit ${lim}s) $(date -u +%T)" | tee -a "$OUT/log.txt"
