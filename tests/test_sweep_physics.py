@@ -5,7 +5,8 @@ On the H100 the oracle scored 98.2% on sweep_without_exceeding over 1000 episode
 same benchmark (benchmarks.oracles, seed 7) failed attempts 31, 79, 88 and 91 of the first 100.
 Each time, three blocks were required, and a later push drove its block into one already in the
 zone, which shoved that one onto the line. `sweep_oracle.push_is_clean(..., clearance)` now
-rejects such targets. This test replays two of those episodes in data-generation mode.
+rejects such targets. This test replays two of those episodes in data-generation mode. It is
+`slow` (~45-70 s of MJX-Warp physics on 2 cores; CI kept under 30 min): run it with -m slow.
 """
 import os
 
@@ -29,6 +30,7 @@ TASK, LEVEL = "sweep_without_exceeding", "train"
 SHOVED = (31, 88)  # attempts that failed with the block-into-block push
 
 
+@pytest.mark.slow
 def test_oracle_keeps_placed_blocks_off_the_line():
   n = len(SHOVED)
   ts = R.TaskSet([TASK], LEVEL, bonus_steps=0, construction_limit=False)
