@@ -40,8 +40,9 @@ stage_prim() {
 # The stream runner on the H100 (2026-12-14) did not finish 21,000 trials in 100 s, against ~1 s
 # per 200-step lockstep batch: time a short stream under each CUDA-graph capture mode (suspect:
 # Warp's default captures anew whenever the buffer addresses change), then one lockstep type.
-# The fastest stream probe's graph mode (else lockstep) goes to /tmp/prim_choice, and the later
-# stages of this call use it (VIMAJAX_GRAPH_MODE, PRIM_MODE / PRIM_GRAPH) unless those are set.
+# The fastest stream probe's graph mode (else lockstep) goes to /tmp/prim_choice, which the prim
+# stage uses unless PRIM_MODE / PRIM_GRAPH are set. The other stages keep VIMAJAX_GRAPH_MODE (their
+# lockstep rollouts ran with the default capture on the H100).
 stage_primprobe() {
   local since; since=$(wc -l < benchmarks/results.csv)
   for g in ${PROBE_GRAPHS:-none jax warp}; do
@@ -83,10 +84,6 @@ pack() {
 for s in "$@"; do
   if ! declare -F "stage_$s" >/dev/null; then
     echo "unknown stage $s; valid: env world worldjax prim primprobe model train gen oracles eval" | tee -a "$OUT/log.txt"; continue
-  fi
-  if [ -z "${VIMAJAX_GRAPH_MODE:-}" ] && [ -s /tmp/prim_choice ]; then
-    read -r picked _ < /tmp/prim_choice
-    [ "$picked" != auto ] && export VIMAJAX_GRAPH_MODE=$picked && echo "graph mode $picked (primprobe)"
   fi
   lim_var="LIMIT_$s"; lim=${!lim_var:-${LIMIT[$s]:-300}}
   echo "=== $s (limit ${lim}s) $(date -u +%T)" | tee -a "$OUT/log.txt"
