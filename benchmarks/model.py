@@ -3,6 +3,7 @@
     python -m benchmarks.model                                 # GPU: VIMA 200M, 92M, 20M, batch 128
     python -m benchmarks.model --lm minilm --lm-path cache/minilm   # the pretrained MiniLM weights
     python -m benchmarks.model --sizes 2M --batch 2 --quick --iters 2 --max-seconds 120  # CPU check
+    python -m benchmarks.model --sizes 200M --dropout threefry,rbg,unsafe_rbg,off   # dropout A/B
 
 The batch has the training pipeline's shapes (train/configs/base.py): `--steps` steps of
 `--objects` object slots per view (Q = 2 * objects tokens per step, 9 = MAX_OBJECTS + one
@@ -21,15 +22,28 @@ included, as executed). MFU = those FLOPs / step time / the device's dense bf16 
 (`peak_flops`: H100/H200 SXM 989 TFLOP/s). XLA's own count (`cost_analysis`, elementwise ops
 included) is recorded too as `mfu_xla`, and `6 * params * tokens` in the row's config for comparison.
 
-Budget: sizes run in the order given (biggest first by default, so the 200M row comes first);
-the timed loop stops after `--iters` steps or its share of `--max-seconds`, and a size is skipped
-when the budget is spent. Rows are appended to
-benchmarks/results.csv (`benchmarks.results.append`) as each size finishes.
+Dropout (`--dropout`, comma list, run in that order; default `threefry`, i.e. what training did
+before `config.prng_impl`): every variant times the same forward+backward step of the same model,
+params and batch, compiled on its own, with dropout (p = model.dropout on the controller, the
+LM's config on the LM) drawn from `jax.random.key(1, impl=...)`: `threefry` (threefry2x32, jax's
+default), `rbg` / `unsafe_rbg` (XLA RngBitGenerator bits; train.train_lib.PRNG_IMPLS); `off` is
+deterministic=True (no dropout at all: the floor the RNG choice can reach). The variant is the
+row config's `dropout` field (so benchmarks.summary keeps them apart), together with
+`random_bits_per_step` (elements of random bits the step draws; 0 for `off`). Matmul FLOPs are
+checked to be equal across variants (RuntimeError otherwise): MFU differences are step time only.
+
+Budget: sizes run in the order given (biggest first by default, so the 200M row comes first),
+each with every dropout variant; each (size, variant) timed loop stops after `--iters` steps or
+0.25 x (the `--max-seconds` left after its compile) / (timed loops still to run); a size is
+skipped once the budget is spent, and so is every variant but the first of a size already
+started (its init is paid). Rows are appended to benchmarks/results.csv
+(`benchmarks.results.append`) as each variant finishes.
 """
 from __future__ import annotations
 
 import argparse
 import collections
+import functools
 import math
 import os
 import re
@@ -48,6 +62,7 @@ from models.vima import Batch, Images, Prompt, loss_fn, make_prompt_layout
 # Dense bf16 peak (no sparsity) by device_kind substring, most specific first.
 PEAK_BF16 = (("H100 PCIe", 756e12), ("H100 NVL", 835e12), ("H100", 989e12), ("H200", 989e12),
              ("GH200", 989e12), ("A100", 312e12), ("L4", 121e12), ("A10G", 125e12))
+DROPOUT_VARIANTS = ("threefry", "rbg", "unsafe_rbg", "off")
 QUICK = dict(vit_width=32, vit_layers=1, vit_heads=2, vit_output_dim=32, bbox_hidden=16,
              action_hidden=16, head_hidden=16, embed_dim=64, n_layers=1, xattn_heads=2,
              sattn_heads=2)
@@ -134,6 +149,39 @@ def matmul_flops_by_module(jaxpr, depth: int = 3) -> dict:
 
   walk(jaxpr, 1)
   return dict(out)
+
+
+def jaxpr_random_bits(jaxpr) -> int:
+  """Elements of random bits drawn by a jaxpr (random_bits outputs; nested calls as in
+  jaxpr_matmul_flops)."""
+  total = 0
+  for eqn in jaxpr.eqns:
+    name = eqn.primitive.name
+    if name == "random_bits":
+      total += math.prod(eqn.outvars[0].aval.shape)
+    elif name == "cond":
+      total += max(jaxpr_random_bits(b.jaxpr) for b in eqn.params["branches"])
+    else:
+      mult = eqn.params.get("length", 1) if name == "scan" else 1
+      total += mult * sum(jaxpr_random_bits(j) for j in _sub_jaxprs(eqn.params))
+  return total
+
+
+def parse_dropout(text: str) -> list[str]:
+  """"threefry,rbg" -> ["threefry", "rbg"]; ValueError naming DROPOUT_VARIANTS on a bad or
+  repeated name."""
+  out = [v.strip() for v in text.split(",") if v.strip()]
+  bad = [v for v in out if v not in DROPOUT_VARIANTS]
+  if bad or not out or len(set(out)) < len(out):
+    raise ValueError(f"--dropout {text!r}: give distinct names from {list(DROPOUT_VARIANTS)}"
+                     + (f" (unknown: {bad})" if bad else ""))
+  return out
+
+
+def dropout_key(variant: str, seed: int = 1):
+  """The benchmark's dropout key of `variant` (`off`: a threefry key the step ignores)."""
+  from train.train_lib import prng_key
+  return prng_key(seed, "threefry" if variant == "off" else variant)
 
 
 def matmul_flops(fn, *args) -> int:
@@ -240,7 +288,10 @@ def make_batch(b, steps, objects, words, images, prompt_objects, frame_hw, vocab
                jnp.ones((b, steps), bool))
 
 
-def bench(model_name, size, args, lm, lm_params, lm_label, budget_s) -> dict:
+def bench(model_name, size, args, lm, lm_params, lm_label, budget, variants=("threefry",)) -> list:
+  """Times `size` once per dropout variant -> one result dict per variant timed. budget(j) -> the
+  timed-loop seconds of variant j (asked before and after its compile), None once spent: then
+  variants after the first are skipped."""
   prompt_len = args.prompt_len or args.prompt_words + args.prompt_images * 2 * args.prompt_objects
   overrides = dict(dtype="bfloat16", max_prompt_len=prompt_len)
   if args.quick:
@@ -256,46 +307,71 @@ def bench(model_name, size, args, lm, lm_params, lm_label, budget_s) -> dict:
     params = {"params": dict(params["params"], lm=lm_params)}
   init_s = time.perf_counter() - t0
   print(f"{size}: init {init_s:.1f} s", flush=True)
-
-  def loss(p, batch, key):
-    return loss_fn(model.apply(p, batch, False, rngs={"dropout": key}), batch)[0]
-
-  grad_fn = jax.value_and_grad(loss)
-  key = jax.random.key(1)
-  t0 = time.perf_counter()
-  traced = jax.jit(grad_fn).trace(params, batch, key)
-  flops = jaxpr_matmul_flops(traced.jaxpr.jaxpr)
-  if args.flops_by_module:
-    by = matmul_flops_by_module(traced.jaxpr.jaxpr)
-    for (path, d), v in sorted(by.items(), key=lambda kv: -kv[1])[:args.flops_by_module]:
-      print(f"  {v / 1e12:7.2f} TFLOP {100 * v / flops:5.1f}% {d} {path}", flush=True)
-  compiled = traced.lower().compile()
-  compile_s = time.perf_counter() - t0  # trace + lower + compile
-  flops_xla = xla_flops(compiled)
-  step_s, n = timed_loop(lambda: compiled(params, batch, key), args.warmup, args.iters, budget_s)
   leaves = jax.tree_util.tree_leaves_with_path(params["params"])
   n_params = sum(x.size for _, x in leaves)
   n_lm = sum(x.size for p, x in leaves if getattr(p[0], "key", None) == "lm")
   q = 2 * args.objects
   tokens = args.batch * args.steps * (q + 1)  # controller tokens (objects + action per step)
-  conf = dict(model=model_name, size=size, batch=args.batch, steps=args.steps,
-              objects_per_view=args.objects, prompt_objects_per_view=args.prompt_objects,
-              prompt_tokens=cfg.max_prompt_len, dtype=cfg.dtype, lm=lm_label, quick=args.quick,
-              params=int(n_params), lm_params=int(n_lm), matmul_flops_per_step=flops,
-              xla_flops_per_step=flops_xla,
-              six_n_tokens=6 * (n_params - n_lm) * tokens, timed_iters=n, init_s=round(init_s, 2))
   peak = peak_flops()
-  row = lambda metric, value, unit: append("model_fwd_bwd", metric, value, unit,
-                                           backend=jax.default_backend(), num_envs=args.batch,
-                                           config=conf, path=args.results)
-  row("samples_per_s", args.batch / step_s, "samples/s")
-  row("step_time", step_s * 1e3, "ms")
-  row("compile_time", compile_s, "s")
-  if peak:
-    row("mfu", flops / step_s / peak, "fraction")
-    row("mfu_xla", flops_xla / step_s / peak, "fraction")
-  return dict(size=size, step_s=step_s, compile_s=compile_s, flops=flops, flops_xla=flops_xla,
-              mfu=flops / step_s / peak if peak else None, params=n_params)
+  results = []
+  for j, variant in enumerate(variants):
+    if j and budget(j) is None:  # the first variant of a size that started always runs
+      print(f"{size} dropout={variant}: skipped, --max-seconds {args.max_seconds:g} spent",
+            flush=True)
+      continue
+    r = bench_variant(model, params, batch, variant, args, args.flops_by_module and j == 0,
+                      lambda: budget(j) or 0.0)
+    if results and r["flops"] != results[0]["flops"]:
+      raise RuntimeError(f"{size}: matmul FLOPs differ between dropout={results[0]['dropout']} "
+                         f"({results[0]['flops']}) and dropout={variant} ({r['flops']})")
+    conf = dict(model=model_name, size=size, batch=args.batch, steps=args.steps,
+                objects_per_view=args.objects, prompt_objects_per_view=args.prompt_objects,
+                prompt_tokens=cfg.max_prompt_len, dtype=cfg.dtype, lm=lm_label, quick=args.quick,
+                dropout=variant, random_bits_per_step=r["random_bits"],
+                params=int(n_params), lm_params=int(n_lm), matmul_flops_per_step=r["flops"],
+                xla_flops_per_step=r["flops_xla"], six_n_tokens=6 * (n_params - n_lm) * tokens,
+                timed_iters=r["iters"], init_s=round(init_s, 2))
+    row = lambda metric, value, unit: append("model_fwd_bwd", metric, value, unit,
+                                             backend=jax.default_backend(), num_envs=args.batch,
+                                             config=conf, path=args.results)
+    row("samples_per_s", args.batch / r["step_s"], "samples/s")
+    row("step_time", r["step_s"] * 1e3, "ms")
+    row("compile_time", r["compile_s"], "s")
+    if peak:
+      row("mfu", r["flops"] / r["step_s"] / peak, "fraction")
+      row("mfu_xla", r["flops_xla"] / r["step_s"] / peak, "fraction")
+    r |= dict(size=size, params=n_params, mfu=r["flops"] / r["step_s"] / peak if peak else None)
+    results.append(r)
+    mfu = "n/a" if r["mfu"] is None else f"{100 * r['mfu']:.1f}%"
+    print(f"{model_name} {size} dropout={variant}: {args.batch / r['step_s']:.1f} samples/s, "
+          f"step {r['step_s'] * 1e3:.1f} ms, MFU {mfu} ({r['flops'] / 1e12:.2f} matmul "
+          f"TFLOP/step, XLA {r['flops_xla'] / 1e12:.2f}; {r['random_bits']:.4g} random "
+          f"bits), compile {r['compile_s']:.1f} s, {r['iters']} timed steps", flush=True)
+  return results
+
+
+def bench_variant(model, params, batch, variant, args, by_module, budget) -> dict:
+  """Traces, compiles and times one fwd+bwd step with dropout `variant`; budget() -> the timed
+  loop's seconds (asked after the compile; 0: just the minimum iterations)."""
+  deterministic = variant == "off"
+
+  def loss(p, batch, key):
+    return loss_fn(model.apply(p, batch, deterministic, rngs={"dropout": key}), batch)[0]
+
+  key = dropout_key(variant)
+  t0 = time.perf_counter()
+  traced = jax.jit(jax.value_and_grad(loss)).trace(params, batch, key)
+  flops = jaxpr_matmul_flops(traced.jaxpr.jaxpr)
+  bits = jaxpr_random_bits(traced.jaxpr.jaxpr)
+  if by_module:
+    by = matmul_flops_by_module(traced.jaxpr.jaxpr)
+    for (path, d), v in sorted(by.items(), key=lambda kv: -kv[1])[:args.flops_by_module]:
+      print(f"  {v / 1e12:7.2f} TFLOP {100 * v / flops:5.1f}% {d} {path}", flush=True)
+  compiled = traced.lower().compile()
+  compile_s = time.perf_counter() - t0  # trace + lower + compile
+  step_s, n = timed_loop(lambda: compiled(params, batch, key), args.warmup, args.iters, budget())
+  return dict(dropout=variant, step_s=step_s, compile_s=compile_s, flops=flops,
+              flops_xla=xla_flops(compiled), random_bits=bits, iters=n)
 
 
 def main(argv=None) -> int:
@@ -314,17 +390,26 @@ def main(argv=None) -> int:
   ap.add_argument("--lm", default="minilm-random", choices=["minilm-random", "minilm", "t5", "tiny"])
   ap.add_argument("--lm-path", default=None, help="local HF folder (default: the minilm package)")
   ap.add_argument("--quick", action="store_true", help="tiny widths (CPU smoke check)")
+  ap.add_argument("--dropout", default="threefry",
+                  help=f"comma-separated dropout variants of {list(DROPOUT_VARIANTS)}, timed in "
+                  "this order (threefry: jax's default key; rbg/unsafe_rbg: key(seed, impl=...); "
+                  "off: deterministic=True)")
   ap.add_argument("--flops-by-module", type=int, default=0, metavar="K",
                   help="print the K modules with the most matmul FLOPs (forward / backward)")
   ap.add_argument("--warmup", type=int, default=2)
   ap.add_argument("--iters", type=int, default=20, help="timed steps at most")
   ap.add_argument("--results", default=RESULTS, help="CSV the rows are appended to")
   ap.add_argument("--max-seconds", type=float, default=150.0,
-                  help="budget for all sizes, compile included (timed loops get their share)")
+                  help="budget for all sizes and dropout variants, compile included (timed loops "
+                  "get their share)")
   args = ap.parse_args(argv)
   bad = [s for s in args.sizes.split(",") if s not in sizes.ALL_SIZES]
   if bad:
     ap.error(f"unknown sizes {bad}; choose from {list(sizes.ALL_SIZES)}")
+  try:
+    variants = parse_dropout(args.dropout)
+  except ValueError as e:
+    ap.error(str(e))
   cpu_safe_dispatch()
   t_start = time.perf_counter()
   print(f"benchmarks.model on {device_name()} ({jax.default_backend()}), peak bf16 "
@@ -332,17 +417,21 @@ def main(argv=None) -> int:
   dt = jnp.bfloat16
   lm, lm_params, lm_label = make_lm(args.lm, args.lm_path, dt)
   todo = args.sizes.split(",")
-  for i, size in enumerate(todo):
+
+  def budget(i, j):  # timed seconds of variant j of size i, None once --max-seconds is spent
     left = args.max_seconds - (time.perf_counter() - t_start)
-    if left <= 0:
+    return 0.25 * left / ((len(todo) - i) * len(variants) - j) if left > 0 else None
+
+  for i, size in enumerate(todo):
+    if budget(i, 0) is None:
       print(f"{size}: skipped, --max-seconds {args.max_seconds:g} spent", flush=True)
       continue
-    r = bench(args.model, size, args, lm, lm_params, lm_label, budget_s=0.25 * left / (len(todo) - i))
-    mfu = "n/a" if r["mfu"] is None else f"{100 * r['mfu']:.1f}%"
-    print(f"{args.model} {size}: {args.batch / r['step_s']:.1f} samples/s, step "
-          f"{r['step_s'] * 1e3:.1f} ms, MFU {mfu} ({r['flops'] / 1e12:.2f} matmul TFLOP/step, XLA "
-          f"{r['flops_xla'] / 1e12:.2f}), compile {r['compile_s']:.1f} s, elapsed "
-          f"{time.perf_counter() - t_start:.0f} s", flush=True)
+    rs = bench(args.model, size, args, lm, lm_params, lm_label, functools.partial(budget, i),
+               variants)
+    if len(rs) > 1:
+      print(f"{args.model} {size} step time vs dropout={rs[0]['dropout']}: " + ", ".join(
+          f"{r['dropout']} {r['step_s'] / rs[0]['step_s']:.3f}x" for r in rs[1:]), flush=True)
+    print(f"elapsed {time.perf_counter() - t_start:.0f} s", flush=True)
   return 0
 
 

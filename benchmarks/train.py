@@ -3,6 +3,7 @@
   python -m benchmarks.train                  # GPU: VIMA 200M, 20M, 2M, bf16, batch 128, t_pad 8
   python -m benchmarks.train --dataset data/real --lm-path cache/minilm --pretrained-lm
   python -m benchmarks.train --tiny --sizes 2M --steps 3 --max-seconds 240    # CPU check
+  python -m benchmarks.train --sizes 200M --dropout threefry,rbg,off         # dropout-PRNG A/B
 
 Per size it appends rows to benchmarks/results.csv (benchmarks/results.py::append):
   train_bc compile_s (trace + lower + compile), step_s, samples_per_s (trajectories/s), mfu and
@@ -24,7 +25,13 @@ FLOPs: matmul FLOPs (2*M*N*K of every dot/conv) of the whole train step's jaxpr 
 elimination (forward, backward and optimiser; frozen-LM weight gradients, which are zeroed and so
 never computed by XLA, drop out), see benchmarks.model.matmul_flops; MFU = flops / (step_s *
 peak_bf16 * devices). XLA's cost-analysis count is recorded as mfu_xla.
-Budget: sizes run in the order given and a size is skipped once --max-seconds is spent.
+Dropout (`--dropout`, as benchmarks.model's): each variant compiles and times the train step on
+the same batch: threefry / rbg / unsafe_rbg = `config.prng_impl` of the run's dropout key
+(train_lib.dropout_key), off = train_step(deterministic=True). The train_bc rows carry it as
+config `dropout`; the input pipeline is timed once per size and its headroom is against the first
+variant's step time. The state carries over from variant to variant (donated buffers).
+Budget: sizes run in the order given and a size is skipped once --max-seconds is spent; the
+variants of a size share its train-step timing budget.
 """
 from __future__ import annotations
 
@@ -38,8 +45,8 @@ import jax
 import numpy as np
 
 from benchmarks.results import RESULTS
-from benchmarks.model import (cpu_safe_dispatch, jaxpr_matmul_flops, peak_flops, timed_loop,
-                              xla_flops)
+from benchmarks.model import (DROPOUT_VARIANTS, cpu_safe_dispatch, jaxpr_matmul_flops,
+                              jaxpr_random_bits, parse_dropout, peak_flops, timed_loop, xla_flops)
 
 SYNTHETIC_DIR = "runs/bench-synthetic"
 
@@ -79,6 +86,7 @@ def bench_size(size, args, root, budget_s, log=print) -> dict:
   from benchmarks.results import append
   from train import input_pipeline as ip
   from train import optim, train_lib
+  from train.configs import base
   cfg = make_config(size, args)
   mc, model, lm_params = train_lib.build_model(cfg)
   spec = ip.make_spec(cfg, mc)
@@ -97,28 +105,37 @@ def bench_size(size, args, root, budget_s, log=print) -> dict:
   init_s = time.perf_counter() - t0
   log(f"{size}: init {init_s:.1f} s", flush=True)
   n_train, n_frozen = optim.trainable_count(state.params, cfg)
-  step = functools.partial(train_lib.train_step, model=model, tx=tx)
-  fn = jax.jit(step, in_shardings=(repl, data_sh, repl), out_shardings=(repl, repl),
-               donate_argnums=(0,))
-  t0 = time.perf_counter()
-  traced = fn.trace(state, batch, dkey)
-  flops = dce_matmul_flops(traced.jaxpr.jaxpr)
-  compiled = traced.lower().compile()
-  compile_s = time.perf_counter() - t0
-  flops_xla = xla_flops(compiled)
-  log(f"{size}: compiled in {compile_s:.1f} s", flush=True)
-  box = {"state": state}
-
-  def one():
-    box["state"], box["m"] = compiled(box["state"], batch, dkey)
-    return box["state"]
-
-  step_s, n_timed = timed_loop(one, args.warmup, args.steps, 0.6 * budget_s)
-  sps = args.batch / step_s
   dev = jax.devices()[0]
   peak = peak_flops(dev)
-  mfu = flops / (step_s * peak * jax.device_count()) if peak else None
-  mfu_xla = flops_xla / (step_s * peak * jax.device_count()) if peak else None
+  box = {"state": state}
+  timed = []
+  variants = getattr(args, "variants", None) or ["threefry"]
+  for variant in variants:
+    det = variant == "off"
+    key = dkey if det else train_lib.dropout_key(base.override(cfg, {"prng_impl": variant}))
+    step = functools.partial(train_lib.train_step, model=model, tx=tx, deterministic=det)
+    fn = jax.jit(step, in_shardings=(repl, data_sh, repl), out_shardings=(repl, repl),
+                 donate_argnums=(0,))
+    t0 = time.perf_counter()
+    traced = fn.trace(box["state"], batch, key)
+    flops = dce_matmul_flops(traced.jaxpr.jaxpr)
+    bits = jaxpr_random_bits(traced.jaxpr.jaxpr)
+    if timed and flops != timed[0]["flops"]:
+      raise RuntimeError(f"{size}: matmul FLOPs differ between dropout={timed[0]['dropout']} "
+                         f"({timed[0]['flops']}) and dropout={variant} ({flops})")
+    compiled = traced.lower().compile()
+    compile_s = time.perf_counter() - t0
+    log(f"{size} dropout={variant}: compiled in {compile_s:.1f} s", flush=True)
+
+    def one(compiled=compiled, key=key):
+      box["state"], box["m"] = compiled(box["state"], batch, key)
+      return box["state"]
+
+    step_s, n_timed = timed_loop(one, args.warmup, args.steps, 0.6 * budget_s / len(variants))
+    mfu = flops / (step_s * peak * jax.device_count()) if peak else None
+    timed.append({"dropout": variant, "flops": flops, "flops_xla": xla_flops(compiled),
+                  "random_bits": bits, "compile_s": compile_s, "step_s": step_s,
+                  "n_timed": n_timed, "mfu": mfu, "loss": float(box["m"]["loss"])})
   # The input pipeline alone, through the training iterator with the training config's workers,
   # read threads and prefetch. Batches in flight (workers x (threads + prefetch)) are made ahead
   # while the first one waits for worker start-up; they are skipped (within a share of the budget)
@@ -140,6 +157,7 @@ def bench_size(size, args, root, budget_s, log=print) -> dict:
     n_got += 1
   pipe_s = (time.perf_counter() - t1) / n_got
   del it
+  step_s = timed[0]["step_s"]  # the pipeline's headroom is against the first variant
   leaves = jax.tree_util.tree_leaves_with_path(box["state"].params)  # the first state was donated
   n_lm = sum(x.size for p, x in leaves if getattr(p[0], "key", None) == "lm")
   n_all = sum(x.size for _, x in leaves)
@@ -150,29 +168,35 @@ def bench_size(size, args, root, budget_s, log=print) -> dict:
           "lm_weights": ("tiny-random" if cfg.lm.tiny else
                          "random-init" if cfg.lm.random_init else "pretrained"),
           "workers": args.workers, "threads": cfg.num_threads, "prefetch": cfg.prefetch,
-          "pipeline_skipped": skipped, "pipeline_in_flight": n_skip - 1, "matmul_flops_per_step": flops, "xla_flops_per_step": flops_xla,
-          "six_n_tokens": 6 * (n_all - n_lm) * tokens, "timed_steps": n_timed,
+          "pipeline_skipped": skipped, "pipeline_in_flight": n_skip - 1,
+          "six_n_tokens": 6 * (n_all - n_lm) * tokens,
           "init_s": round(init_s, 2), "dataset": root, "pipeline_batches": n_got,
           "pipeline_startup_s": round(t_first, 2),
-          "batch_make_s_mean": round(float(np.mean(make_s)), 4),
-          "loss": float(box["m"]["loss"])}
-  row = lambda bench, metric, value, unit, backend=dev.platform: append(
-      bench, metric, value, unit, backend=backend, num_envs=args.batch, config=conf,
-      path=args.results)
-  row("train_bc", "compile_s", compile_s, "s")
-  row("train_bc", "step_s", step_s, "s")
-  row("train_bc", "samples_per_s", sps, "trajectories/s")
-  if mfu is not None:
-    row("train_bc", "mfu", mfu, "fraction")
-    row("train_bc", "mfu_xla", mfu_xla, "fraction")
-  row("input_pipeline", "samples_per_s", args.batch / pipe_s, "trajectories/s", "host")
-  row("input_pipeline", "headroom", step_s / pipe_s, "x train step", "host")
+          "batch_make_s_mean": round(float(np.mean(make_s)), 4)}
+
+  def row(bench, metric, value, unit, conf, backend=dev.platform):
+    append(bench, metric, value, unit, backend=backend, num_envs=args.batch, config=conf,
+           path=args.results)
+
+  for t in timed:
+    c = conf | {"dropout": t["dropout"], "random_bits_per_step": t["random_bits"],
+                "matmul_flops_per_step": t["flops"], "xla_flops_per_step": t["flops_xla"],
+                "timed_steps": t["n_timed"], "loss": t["loss"]}
+    row("train_bc", "compile_s", t["compile_s"], "s", c)
+    row("train_bc", "step_s", t["step_s"], "s", c)
+    row("train_bc", "samples_per_s", args.batch / t["step_s"], "trajectories/s", c)
+    if t["mfu"] is not None:
+      row("train_bc", "mfu", t["mfu"], "fraction", c)
+      row("train_bc", "mfu_xla", t["flops_xla"] / (t["step_s"] * peak * jax.device_count()),
+          "fraction", c)
+  c = conf | {"dropout": timed[0]["dropout"]}
+  row("input_pipeline", "samples_per_s", args.batch / pipe_s, "trajectories/s", c, "host")
+  row("input_pipeline", "headroom", step_s / pipe_s, "x train step", c, "host")
   # what the workers could deliver with a core each: workers / per-batch cost
   row("input_pipeline", "headroom_from_batch_cost", step_s * args.workers / np.mean(make_s),
-      "x train step", "host")
-  return {"size": size, "compile_s": compile_s, "step_s": step_s, "samples_per_s": sps,
-          "mfu": mfu, "flops": flops, "flops_xla": flops_xla, "pipeline_s": pipe_s,
-          "headroom": step_s / pipe_s, "make_s": float(np.mean(make_s))}
+      "x train step", c, "host")
+  return {"size": size, "variants": timed, "pipeline_s": pipe_s, "headroom": step_s / pipe_s,
+          "make_s": float(np.mean(make_s))}
 
 
 def main(argv=None) -> int:
@@ -189,10 +213,17 @@ def main(argv=None) -> int:
                  "default: the minilm package, else cache/minilm")
   p.add_argument("--pretrained-lm", action="store_true", help="load the MiniLM weights")
   p.add_argument("--tiny", action="store_true", help="CPU check: stand-in encoders (see tests)")
+  p.add_argument("--dropout", default="threefry",
+                 help=f"comma-separated dropout variants of {list(DROPOUT_VARIANTS)} (threefry / "
+                 "rbg / unsafe_rbg: config.prng_impl; off: no dropout), timed in this order")
   p.add_argument("--results", default=RESULTS, help="CSV the rows are appended to")
   p.add_argument("--max-seconds", type=float, default=150.0,
                  help="budget for all sizes, compile included")
   a = p.parse_args(argv)
+  try:
+    a.variants = parse_dropout(a.dropout)
+  except ValueError as e:
+    p.error(str(e))
   if a.tiny and a.batch == 128:
     a.batch = 8
   cpu_safe_dispatch()
@@ -211,12 +242,15 @@ def main(argv=None) -> int:
       print(f"{size}: skipped, --max-seconds {a.max_seconds:g} spent", flush=True)
       continue
     r = bench_size(size, a, root, budget_s=0.3 * left / (len(todo) - i))
-    mfu = "n/a" if r["mfu"] is None else f"{100 * r['mfu']:.1f}%"
-    print(f"{size}: {r['samples_per_s']:.1f} traj/s, step {r['step_s'] * 1e3:.1f} ms, MFU {mfu} "
-          f"({r['flops'] / 1e12:.3f} matmul TFLOP/step, XLA {r['flops_xla'] / 1e12:.3f}), compile "
-          f"{r['compile_s']:.1f} s; pipeline {r['pipeline_s'] * 1e3:.1f} ms/batch (headroom "
-          f"{r['headroom']:.2f}x, {r['make_s'] * 1e3:.0f} ms per batch per worker); elapsed "
-          f"{time.perf_counter() - t_start:.0f} s", flush=True)
+    for v in r["variants"]:
+      mfu = "n/a" if v["mfu"] is None else f"{100 * v['mfu']:.1f}%"
+      print(f"{size} dropout={v['dropout']}: {a.batch / v['step_s']:.1f} traj/s, step "
+            f"{v['step_s'] * 1e3:.1f} ms, MFU {mfu} ({v['flops'] / 1e12:.3f} matmul TFLOP/step, "
+            f"XLA {v['flops_xla'] / 1e12:.3f}; {v['random_bits']:.4g} random bits), compile "
+            f"{v['compile_s']:.1f} s", flush=True)
+    print(f"{size}: pipeline {r['pipeline_s'] * 1e3:.1f} ms/batch (headroom {r['headroom']:.2f}x "
+          f"vs dropout={r['variants'][0]['dropout']}, {r['make_s'] * 1e3:.0f} ms per batch per "
+          f"worker); elapsed {time.perf_counter() - t_start:.0f} s", flush=True)
   return 0
 
 

@@ -6,8 +6,10 @@ checkpoints and logs around them:
 * bf16 compute (`config.model.dtype`), fp32 parameters and optimiser state;
 * data-parallel over every device of every process: a 1-D `Mesh` ("data"), the batch sharded on its
   leading axis, the state replicated; `jax.distributed.initialize` when `config.distributed.enabled`;
-* the dropout key of step s is fold_in(key(seed), s) and the data of step s is a function of
-  (seed, s), so a resumed run reproduces an uninterrupted one.
+* the dropout key of step s is fold_in(fold_in(key(seed, impl), 2), s) with impl =
+  `config.prng_impl` (`PRNG_IMPLS`; the parameters always come from the default threefry
+  key(seed)), and the data of step s is a function of (seed, s): nothing random is stored in a
+  checkpoint, so a resumed run reproduces an uninterrupted one.
 """
 from __future__ import annotations
 
@@ -33,6 +35,35 @@ from train.configs import base
 from train.metrics_writer import MetricsWriter
 
 
+# config.prng_impl -> jax PRNG implementation of the dropout key. "threefry" (jax's default) keeps
+# runs bit-identical to those before the field existed; "rbg" / "unsafe_rbg" draw the dropout bits
+# with XLA's RngBitGenerator (Philox on GPU), far cheaper than threefry's hash rounds (t5x and
+# big_vision use them for this). rbg: split / fold_in still go through threefry (well-defined key
+# derivation); unsafe_rbg: those too are RngBitGenerator-based (no guarantee of independence). Both
+# rbg streams are fixed for a given jax/XLA version, backend and sharding, so resume stays exact, but
+# may change across them (threefry does not).
+PRNG_IMPLS = {"threefry": "threefry2x32", "rbg": "rbg", "unsafe_rbg": "unsafe_rbg"}
+
+
+def check_prng_impl(impl: str) -> str:
+  """`impl` if it names a `PRNG_IMPLS` entry, else ValueError naming them (no jax call: safe
+  before jax.distributed.initialize)."""
+  if impl not in PRNG_IMPLS:
+    raise ValueError(f"unknown PRNG implementation {impl!r} (config.prng_impl); valid: "
+                     f"{sorted(PRNG_IMPLS)}")
+  return impl
+
+
+def prng_key(seed: int, impl: str = "threefry"):
+  """jax.random.key(seed) of the named implementation (a `PRNG_IMPLS` key)."""
+  return jax.random.key(seed, impl=PRNG_IMPLS[check_prng_impl(impl)])
+
+
+def dropout_key(config):
+  """The run's dropout key (train_step folds in the step): a function of (seed, prng_impl) only."""
+  return jax.random.fold_in(prng_key(config.seed, config.get("prng_impl", "threefry")), 2)
+
+
 @struct.dataclass
 class TrainState:
   step: jax.Array  # int32 []
@@ -40,12 +71,14 @@ class TrainState:
   opt_state: optax.OptState
 
 
-def train_step(state: TrainState, batch: models.Batch, key, model, tx):
-  """One optimiser step -> (new state, metrics). key: the run's dropout key (folded with step)."""
+def train_step(state: TrainState, batch: models.Batch, key, model, tx, deterministic=False):
+  """One optimiser step -> (new state, metrics). key: the run's dropout key (folded with step);
+  deterministic=True (benchmarks only) trains without dropout and ignores the key."""
   dkey = jax.random.fold_in(key, state.step)
 
   def loss(params):
-    logits = model.apply({"params": params}, batch, deterministic=False, rngs={"dropout": dkey})
+    logits = model.apply({"params": params}, batch, deterministic=deterministic,
+                         rngs={"dropout": dkey})
     return models.loss_fn(logits, batch)
 
   (_, metrics), grads = jax.value_and_grad(loss, has_aux=True)(state.params)
@@ -133,7 +166,9 @@ def to_global(batch, sharding):
 
 
 def init_state(config, model, tx_fn, lm_params, example, repl):
-  key = jax.random.key(config.seed)
+  """-> (TrainState at step 0, optimiser, lr schedule, dropout key: `dropout_key(config)`)."""
+  dkey = dropout_key(config)  # first: a bad prng_impl fails before the init
+  key = jax.random.key(config.seed, impl=PRNG_IMPLS["threefry"])
   k = jax.random.fold_in(key, 1)
   params = fast_init(model, {"params": k, "dropout": k}, example, out_shardings=repl,
                      deterministic=True)["params"]
@@ -147,7 +182,7 @@ def init_state(config, model, tx_fn, lm_params, example, repl):
   tx, schedule = tx_fn(params)
   step0 = jax.device_put(jnp.zeros((), jnp.int32), repl)  # as train_step returns it: no 2nd compile
   state = TrainState(step0, params, jax.jit(tx.init, out_shardings=repl)(params))
-  return state, tx, schedule, jax.random.fold_in(key, 2)
+  return state, tx, schedule, dkey
 
 
 # ----------------------------------------------------------------------------- main loop
@@ -155,6 +190,7 @@ def train_and_evaluate(config, workdir: str | Path, log=print) -> dict:
   """Trains config.num_train_steps steps in `workdir` (resuming from its latest checkpoint);
   returns a summary dict (also written to <workdir>/summary.json)."""
   t_run = time.perf_counter()
+  check_prng_impl(config.get("prng_impl", "threefry"))  # fail before any data or model work
   init_distributed(config)
   if os.environ.get("JAX_PLATFORMS", "") == "cpu":
     # jaxlib 0.10 CPU sometimes never finishes an execution (every XLA worker idle in
