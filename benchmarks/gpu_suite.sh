@@ -54,10 +54,12 @@ stage_primprobe() {
   python3 -m benchmarks.pick_graph_mode --since "$since" | tee /tmp/prim_choice
 }
 stage_model() {
-  python3 -m benchmarks.model --sizes "${MODEL_SIZES:-20M,92M,200M}" --batch 128 --max-seconds "${MODEL_SECONDS:-120}"
+  python3 -m benchmarks.model --sizes "${MODEL_SIZES:-20M,92M,200M}" --batch 128 --max-seconds "${MODEL_SECONDS:-120}" \
+    ${MODEL_DROPOUT:+--dropout "$MODEL_DROPOUT"}
 }
 stage_train() {
-  python3 -m benchmarks.train --sizes "${TRAIN_SIZES:-2M,20M,200M}" --batch 128 --max-seconds "${TRAIN_SECONDS:-150}"
+  python3 -m benchmarks.train --sizes "${TRAIN_SIZES:-2M,20M,200M}" --batch 128 --max-seconds "${TRAIN_SECONDS:-150}" \
+    ${TRAIN_DROPOUT:+--dropout "$TRAIN_DROPOUT"}
 }
 
 stage_gen() {
