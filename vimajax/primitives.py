@@ -1,8 +1,9 @@
 """VIMA-Bench action primitives (spec §1.5, §1.6): suction pick-place and spatula push.
 
 `run` / `pick_place` / `push` work on ONE env; `batch_run` is the batched form (a while_loop over a
-vmapped step, early exit when every env is done), the one that works on MJX-Warp. Plans and
-controllers live in `vimajax.motion`.
+vmapped step, early exit when every env is done), the one that works on MJX-Warp;
+`batch_run_mixed` runs a batch whose envs have different primitives (a kind per env) in ONE such
+loop. Plans and controllers live in `vimajax.motion` / `vimajax.control`.
 
 Each primitive is one bounded loop over physics steps (`max_steps` 240; the pick-place takes
 130-190). Before the loop it clips the action to the bounds (§1.5, §9.4) and solves the
@@ -166,6 +167,7 @@ def _tool_yaw(q):
 
 KINDS = {"pick_place": (plan_pick_place, control_pick_place),
          "push": (plan_push, control_push)}
+KIND_IDS = {"pick_place": PICK, "push": PUSH}  # per-env kind codes of `batch_run_mixed`
 
 
 def _merge(base, other, take):
@@ -202,9 +204,9 @@ def batch_contacts(world, states):
   return jax.vmap(world.contacts)(states)
 
 
-def _tick(world, cfg, kind, plan, st, c, freeze: bool, contacts=None):
-  """One control + physics step of one env. With `freeze`, an env already done is left as is."""
-  _, control = KINDS[kind]
+def _tick(world, cfg, control, plan, st, c, freeze: bool, contacts=None):
+  """One control + physics step of one env; `control(cfg, plan, c, sense)` is the kind's
+  controller. With `freeze`, an env already done is left as is."""
   sn = sense(world, st, contacts)
   c2, ctrl, att, slot, rel = control(cfg, plan, c, sn)
   st2 = world.step(_suction(world, st, att, slot, rel), ctrl)
@@ -215,10 +217,11 @@ def _tick(world, cfg, kind, plan, st, c, freeze: bool, contacts=None):
   return _merge(st2, st, ~on), jax.tree_util.tree_map(lambda a, b: jnp.where(on, a, b), c2, c)
 
 
-def _finish(world, cfg, plan, state0, st, c):
-  """Resets an env whose physics went non-finite; the info. -> (WorldState, PrimitiveInfo)."""
+def _finish(world, cfg, ok, state0, st, c):
+  """Resets an env whose physics went non-finite; the info. ok: the plan's `ok`.
+  -> (WorldState, PrimitiveInfo)."""
   sn = sense(world, st)
-  bad = sn.bad | (c.failed & plan.ok)  # a NaN met inside the loop: that env is reset
+  bad = sn.bad | (c.failed & ok)  # a NaN met inside the loop: that env is reset
   fresh = world.reset(state0.layout, world_id=state0.world_id)
   st = _merge(st, fresh, bad)
   info = PrimitiveInfo(settled=sn.speed < cfg.settle_speed, failed=c.failed | ~c.done | sn.bad,
@@ -241,14 +244,16 @@ def run(world, state, action: dict, kind: str = "pick_place",
     raise ValueError(f"unknown loop {loop!r}; valid: while, scan")
   cfg = with_model(cfg, world.m, world.ix.arm_dof)
   plan, c0 = _start(world, cfg, kind, state, action)
+  control = KINDS[kind][1]
   if loop == "while":
     st, c = jax.lax.while_loop(lambda x: _live(cfg, x[1]),
-                               lambda x: _tick(world, cfg, kind, plan, *x, freeze=False),
+                               lambda x: _tick(world, cfg, control, plan, *x, freeze=False),
                                (state, c0))
   else:
-    (st, c), _ = jax.lax.scan(lambda x, _: (_tick(world, cfg, kind, plan, *x, freeze=True), None),
-                              (state, c0), None, length=cfg.max_steps)
-  return _finish(world, cfg, plan, state, st, c)
+    (st, c), _ = jax.lax.scan(
+        lambda x, _: (_tick(world, cfg, control, plan, *x, freeze=True), None),
+        (state, c0), None, length=cfg.max_steps)
+  return _finish(world, cfg, plan.ok, state, st, c)
 
 
 @full_precision
@@ -261,10 +266,81 @@ def batch_run(world, states, actions: dict, kind: str = "pick_place",
     raise ValueError(f"unknown primitive {kind!r}; valid: {', '.join(KINDS)}")
   cfg = with_model(cfg, world.m, world.ix.arm_dof)
   plan, c0 = jax.vmap(lambda s, a: _start(world, cfg, kind, s, a))(states, actions)
-  tick = jax.vmap(lambda p, s, c, m: _tick(world, cfg, kind, p, s, c, True, m))
+  return _batch_loop(world, cfg, KINDS[kind][1], plan, plan.ok, states, c0)
+
+
+def _batch_loop(world, cfg, control, plan, ok, states, c0):
+  """The while_loop of a batch (leading axis N) over a vmapped `_tick`, until every env is done;
+  then `_finish` per env. -> (WorldState [N], PrimitiveInfo [N])."""
+  tick = jax.vmap(lambda p, s, c, m: _tick(world, cfg, control, p, s, c, True, m))
   st, c = jax.lax.while_loop(lambda x: jnp.any(_live(cfg, x[1])),
                              lambda x: tick(plan, *x, batch_contacts(world, x[0])), (states, c0))
-  return jax.vmap(lambda p, s0, s, cc: _finish(world, cfg, p, s0, s, cc))(plan, states, st, c)
+  return jax.vmap(lambda k, s0, s, cc: _finish(world, cfg, k, s0, s, cc))(ok, states, st, c)
+
+
+# ------------------------------------------------------------------------------------ mixed kinds
+def _select(take, a, b):
+  """Pytree select of one env: a where take (bool []), else b."""
+  return jax.tree_util.tree_map(lambda x, y: jnp.where(take, x, y), a, b)
+
+
+def _control_mixed(cfg, plans, c, sn):
+  """One control step of an env of either kind: both controllers run, the env's own kind's output
+  is kept (plans: (pick-place Plan, push Plan, is_push bool [])). The push controller never
+  attaches, so a push env's suction stays off exactly as under `batch_run(..., "push")`."""
+  pp, pu, is_push = plans
+  return _select(is_push, control_push(cfg, pu, c, sn), control_pick_place(cfg, pp, c, sn))
+
+
+def _start_mixed(world, cfg, state, action, kind):
+  """Both plans of one env and the initial controller of its kind; a kind other than PICK / PUSH
+  starts done and failed (it stands still). -> ((Plan, Plan, is_push), ok bool [], Ctrl)."""
+  pp, cp = _start(world, cfg, "pick_place", state, action)
+  pu, cu = _start(world, cfg, "push", state, action)
+  is_push = kind == PUSH
+  valid = is_push | (kind == PICK)
+  c0 = _select(is_push, cu, cp)
+  c0 = c0.replace(done=c0.done | ~valid, failed=c0.failed | ~valid)
+  return (pp, pu, is_push), jnp.where(is_push, pu.ok, pp.ok) & valid, c0
+
+
+def kind_ids(kinds) -> jnp.ndarray:
+  """int32 [N] kind codes from names (sequence of "pick_place" / "push") or codes (PICK / PUSH).
+  Concrete codes are checked here; traced ones are not (an env with another code fails)."""
+  if isinstance(kinds, (list, tuple)) and kinds and all(isinstance(k, str) for k in kinds):
+    bad = sorted(set(kinds) - set(KIND_IDS))
+    if bad:
+      raise ValueError(f"unknown primitive(s) {bad}; valid: {', '.join(KIND_IDS)}")
+    return jnp.asarray([KIND_IDS[k] for k in kinds], jnp.int32)
+  try:
+    k = np.asarray(kinds)
+  except jax.errors.TracerArrayConversionError:  # traced: checked per env inside the loop
+    k = None
+  if k is not None:
+    if not np.issubdtype(k.dtype, np.integer) or not np.isin(k, (PICK, PUSH)).all():
+      raise ValueError(f"kind codes must be integers PICK={PICK} (pick_place) or PUSH={PUSH} "
+                       f"(push); got {k.tolist()}")
+  return jnp.asarray(kinds, jnp.int32)
+
+
+@full_precision
+def batch_run_mixed(world, states, actions: dict, kinds,
+                    cfg: PrimitiveConfig = PrimitiveConfig()):
+  """A batch (leading axis N) whose envs run different primitives, in ONE while_loop: kinds
+  int [N], PICK (pick-place) or PUSH per env (or names, see `kind_ids`). Each env is planned for
+  both kinds and steered by its own kind's controller, so its trajectory and info are those of
+  `batch_run(world, states, actions, <its kind>)`, but the loop runs max(steps) over the batch
+  instead of max over the pick-place envs + max over the push envs. The NaN-action convention
+  still holds (such an env fails at once and stands still). Works on MJX-JAX and MJX-Warp.
+  -> (WorldState [N], PrimitiveInfo [N])."""
+  kinds = kind_ids(kinds)
+  n = states.held.shape[0]
+  if kinds.shape != (n,):
+    raise ValueError(f"kinds must have shape ({n},) (one per env); got {kinds.shape}")
+  cfg = with_model(cfg, world.m, world.ix.arm_dof)
+  plans, ok, c0 = jax.vmap(lambda s, a, k: _start_mixed(world, cfg, s, a, k))(
+      states, actions, kinds)
+  return _batch_loop(world, cfg, _control_mixed, plans, ok, states, c0)
 
 
 def pick_place(world, state, action: dict, cfg: PrimitiveConfig = PrimitiveConfig(),

@@ -21,8 +21,9 @@ reset) are written for ONE env and vmapped in `batched_rollout`; the executor al
 * `KinematicExecutor` (tests, CPU): ideal suction pick-place (`vimajax.tasks.kinematic`) and a
   kinematic spatula push (`vimajax.tasks.sweeps.kinematic_push`) with the task's constraint check
   at `num_sub` blade positions. It says nothing about the real primitives.
-* `PhysicsExecutor`: `vimajax.primitives.batch_run` (pick_place, then push) in the MJX world, JAX or
-  Warp (env b is world b); the constraint check runs on the settled poses only.
+* `PhysicsExecutor`: `vimajax.primitives.batch_run_mixed` (each env its end effector's primitive,
+  one loop; `batch_run` when the set uses one end effector) in the MJX world, JAX or Warp (env b
+  is world b); the constraint check runs on the settled poses only.
 Observers (what a learned policy sees: `observer(episode, pos, quat, exec_state) -> models.Images`)
 live in `vimajax.policy` (CpuObserver for CPU tests, WarpObserver for the GPU).
 """
@@ -185,12 +186,14 @@ class KinematicExecutor:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class PhysicsExecutor:
-  """MJX primitives (`vimajax.primitives.batch_run`); exec state = `vimajax.world.WorldState`.
+  """MJX primitives (`vimajax.primitives`); exec state = `vimajax.world.WorldState`.
 
-  Each step runs the pick-place loop over the batch, then the push loop; an env takes part in the
-  one of its end effector only (the others get a NaN action, which a primitive rejects before its
-  first physics step, so they stand still and cost nothing). The task's constraint check runs on
-  the settled poses only (the primitives do not expose an in-motion hook)."""
+  With both end effectors in use (`ees`), each step runs ONE loop over the batch
+  (`primitives.batch_run_mixed`): every env runs the primitive of its end effector (suction:
+  pick-place, spatula: push), and the loop lasts as long as the slowest env. With one end effector,
+  `primitives.batch_run` of its primitive. Envs that are not live get a NaN action, which a
+  primitive rejects before its first physics step, so they stand still. The task's constraint
+  check runs on the settled poses only (the primitives do not expose an in-motion hook)."""
 
   world: object  # vimajax.world.World
   primitive_config: object = None  # vimajax.primitives.PrimitiveConfig (default when None)
@@ -213,15 +216,21 @@ class PhysicsExecutor:
     from vimajax import primitives as prim
     cfg = self.primitive_config or prim.PrimitiveConfig()
     ee = episodes.layout.ee
-    failed = jnp.zeros(live.shape, bool)
-    for kind, which in (("pick_place", SUCTION), ("push", SPATULA)):
-      if which not in self.ees:
-        continue
-      on = live & (ee == which)
-      a = {k: jnp.where(on.reshape(-1, 1), getattr(actions, k), jnp.nan)
-           for k in ("pose0_position", "pose0_rotation", "pose1_position", "pose1_rotation")}
-      es, info = prim.batch_run(self.world, es, a, kind, cfg)
-      failed = failed | (on & info.failed)
+    masked = lambda on: {k: jnp.where(on.reshape(-1, 1), getattr(actions, k), jnp.nan) for k in
+                         ("pose0_position", "pose0_rotation", "pose1_position", "pose1_rotation")}
+    if SUCTION in self.ees and SPATULA in self.ees:  # one loop for both kinds
+      on = live & ((ee == SUCTION) | (ee == SPATULA))
+      kinds = jnp.where(ee == SPATULA, prim.PUSH, prim.PICK).astype(jnp.int32)
+      es, info = prim.batch_run_mixed(self.world, es, masked(on), kinds, cfg)
+      failed = on & info.failed
+    else:
+      failed = jnp.zeros(live.shape, bool)
+      for kind, which in (("pick_place", SUCTION), ("push", SPATULA)):
+        if which not in self.ees:
+          continue
+        on = live & (ee == which)
+        es, info = prim.batch_run(self.world, es, masked(on), kind, cfg)
+        failed = failed | (on & info.failed)
     pos, quat = jax.vmap(self.world.object_poses)(es)
     st2 = jax.vmap(check)(episodes, states, pos, quat)
     return es, _where(live, st2, states), failed
