@@ -32,6 +32,11 @@ row config's `dropout` field (so benchmarks.summary keeps them apart), together 
 `random_bits_per_step` (elements of random bits the step draws; 0 for `off`). Matmul FLOPs are
 checked to be equal across variants (RuntimeError otherwise): MFU differences are step time only.
 
+Profile (`--profile DIR`): after its timed loop each variant runs `--profile-steps` more steps
+under jax.profiler.trace (DIR/<size>-<variant>/.../perfetto_trace.json.gz) and prints the device
+busy time per step, its GEMM share and the top kernel groups (benchmarks.kernel_profile). These
+steps are not part of the timing.
+
 Budget: sizes run in the order given (biggest first by default, so the 200M row comes first),
 each with every dropout variant; each (size, variant) timed loop stops after `--iters` steps or
 0.25 x (the `--max-seconds` left after its compile) / (timed loops still to run); a size is
@@ -320,7 +325,7 @@ def bench(model_name, size, args, lm, lm_params, lm_label, budget, variants=("th
             flush=True)
       continue
     r = bench_variant(model, params, batch, variant, args, args.flops_by_module and j == 0,
-                      lambda: budget(j) or 0.0)
+                      lambda: budget(j) or 0.0, label=f"{size}-{variant}")
     if results and r["flops"] != results[0]["flops"]:
       raise RuntimeError(f"{size}: matmul FLOPs differ between dropout={results[0]['dropout']} "
                          f"({results[0]['flops']}) and dropout={variant} ({r['flops']})")
@@ -350,9 +355,10 @@ def bench(model_name, size, args, lm, lm_params, lm_label, budget, variants=("th
   return results
 
 
-def bench_variant(model, params, batch, variant, args, by_module, budget) -> dict:
+def bench_variant(model, params, batch, variant, args, by_module, budget, label="") -> dict:
   """Traces, compiles and times one fwd+bwd step with dropout `variant`; budget() -> the timed
-  loop's seconds (asked after the compile; 0: just the minimum iterations)."""
+  loop's seconds (asked after the compile; 0: just the minimum iterations). With --profile, then
+  profiles --profile-steps more steps into <--profile>/<label> and prints the kernel summary."""
   deterministic = variant == "off"
 
   def loss(p, batch, key):
@@ -370,6 +376,16 @@ def bench_variant(model, params, batch, variant, args, by_module, budget) -> dic
   compiled = traced.lower().compile()
   compile_s = time.perf_counter() - t0  # trace + lower + compile
   step_s, n = timed_loop(lambda: compiled(params, batch, key), args.warmup, args.iters, budget())
+  if getattr(args, "profile", ""):
+    from benchmarks import kernel_profile as kp
+    try:  # a profiler failure (no CUPTI, ...) must not cost the timings
+      trace = kp.profile_steps(lambda: compiled(params, batch, key), args.profile_steps,
+                               os.path.join(args.profile, label or variant))
+      print(f"{label}: trace {trace}", flush=True)
+      if trace:
+        print(kp.format_summary(kp.kernel_times(trace), args.profile_steps), flush=True)
+    except Exception as e:  # noqa: BLE001
+      print(f"{label}: profile failed ({type(e).__name__}: {e})", flush=True)
   return dict(dropout=variant, step_s=step_s, compile_s=compile_s, flops=flops,
               flops_xla=xla_flops(compiled), random_bits=bits, iters=n)
 
@@ -396,6 +412,10 @@ def main(argv=None) -> int:
                   "off: deterministic=True)")
   ap.add_argument("--flops-by-module", type=int, default=0, metavar="K",
                   help="print the K modules with the most matmul FLOPs (forward / backward)")
+  ap.add_argument("--profile", default="", metavar="DIR",
+                  help="after each variant's timing, profile --profile-steps steps into "
+                  "DIR/<size>-<variant> (jax.profiler, Perfetto trace) and print the top kernels")
+  ap.add_argument("--profile-steps", type=int, default=2)
   ap.add_argument("--warmup", type=int, default=2)
   ap.add_argument("--iters", type=int, default=20, help="timed steps at most")
   ap.add_argument("--results", default=RESULTS, help="CSV the rows are appended to")

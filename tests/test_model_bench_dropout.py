@@ -97,7 +97,8 @@ def test_dropout_key_is_derived_from_seed_and_impl():
 # ----------------------------------------------------------------------------- end to end
 def test_model_benchmark_variants_end_to_end(tmp_path, capsys):
   out = tmp_path / "rows.csv"
-  bm.main(TINY_ARGS + ["--dropout", "rbg,off", "--results", str(out)])
+  bm.main(TINY_ARGS + ["--dropout", "rbg,off", "--results", str(out), "--profile",
+                       str(tmp_path / "prof"), "--profile-steps", "1"])
   by = rows_by_variant(out)
   assert set(by) == {"rbg", "off"}
   for rows in by.values():
@@ -112,6 +113,8 @@ def test_model_benchmark_variants_end_to_end(tmp_path, capsys):
   text = capsys.readouterr().out
   assert "2M dropout=rbg:" in text and "2M dropout=off:" in text and "ms, MFU" in text
   assert "step time vs dropout=rbg: off " in text
+  assert text.count("no device streams") == 2  # --profile ran after each variant (CPU: no GPU)
+  assert (tmp_path / "prof" / "2M-rbg").is_dir() and (tmp_path / "prof" / "2M-off").is_dir()
 
 
 def test_model_benchmark_budget_skips_later_variants(tmp_path, capsys):
@@ -150,3 +153,38 @@ def test_resume_with_rbg_dropout_matches_uninterrupted(dataset, tmp_path):
   moved = max(float(np.abs(np.asarray(x) - np.asarray(y)).max())
               for x, y in zip(a, jax.tree.leaves(part["state"].params)))
   assert moved > 0  # the last two steps did change the parameters
+
+
+# ----------------------------------------------------------------------------- kernel profile
+def test_kernel_times_sum_device_streams_only(tmp_path):
+  import gzip
+  from benchmarks import kernel_profile as kp
+  meta = lambda pid, name, tid=None: {"ph": "M", "pid": pid, "name": "thread_name" if tid else
+                                      "process_name", "args": {"name": name},
+                                      **({"tid": tid} if tid else {})}
+  x = lambda pid, tid, name, dur: {"ph": "X", "pid": pid, "tid": tid, "name": name, "ts": 0,
+                                   "dur": dur}
+  events = [meta(1, "/host:CPU"), meta(1, "python", 10), meta(2, "/device:GPU:0"),
+            meta(2, "Stream #13(Compute)", 20), meta(2, "XLA Ops", 21),
+            x(2, 20, "sm90_xmma_gemm_bf16bf16_bf16f32_f32_tn_n_tilesize128x128x64", 600.0),
+            x(2, 20, "loop_multiply_fusion_12", 300.0), x(2, 20, "loop_multiply_fusion_7", 100.0),
+            x(2, 21, "fusion.12", 999.0),  # derived XLA-op line: not counted again
+            x(1, 10, "host work", 5000.0)]
+  path = tmp_path / "perfetto_trace.json.gz"
+  with gzip.open(path, "wt") as f:
+    json.dump({"traceEvents": events}, f)
+  t = kp.kernel_times(str(path))
+  assert t["streams"] == 1 and t["busy_us"] == 1000.0 and t["gemm_us"] == 600.0
+  assert t["kernels"]["loop_multiply_fusion_N"] == [400.0, 2]
+  text = kp.format_summary(t, steps=2)
+  assert "device busy 0.5 ms/step" in text and "GEMM kernels 0.3 ms (60%)" in text
+  assert "no device streams" in kp.format_summary({"streams": 0}, 1)
+
+
+def test_profile_steps_writes_a_trace_on_cpu(tmp_path):
+  from benchmarks import kernel_profile as kp
+  f = jax.jit(lambda x: jnp.tanh(x @ x))
+  x = jnp.ones((64, 64))
+  trace = kp.profile_steps(lambda: f(x), 2, str(tmp_path / "prof"))
+  assert trace and trace.endswith("perfetto_trace.json.gz")
+  assert kp.kernel_times(trace)["streams"] == 0  # a CPU host has no device streams
