@@ -22,6 +22,7 @@ import re
 
 import jax
 
+DERIVED = re.compile(r"XLA (Ops|Modules)|Steps|Framework|TensorFlow|Source|Launch|TraceMe", re.I)
 GEMM = re.compile(r"gemm|xmma|cutlass|cublas|nvjet|matmul|dot_fusion|_dot_", re.I)
 
 
@@ -38,7 +39,8 @@ def profile_steps(fn, steps: int, log_dir: str) -> str | None:
 
 def kernel_times(trace_path: str) -> dict:
   """{"kernels": {grouped name: [total us, count]}, "busy_us": total, "gemm_us": gemm total,
-  "streams": number of device streams seen}."""
+  "streams": number of device streams summed, "lines": {device line: total us} (all of them,
+  derived ones included, to check what was summed)}."""
   with gzip.open(trace_path, "rt") as f:
     data = json.load(f)
   events = data["traceEvents"] if isinstance(data, dict) else data
@@ -48,17 +50,24 @@ def kernel_times(trace_path: str) -> dict:
       procs[e["pid"]] = e["args"]["name"]
     elif e.get("ph") == "M" and e.get("name") == "thread_name":
       threads[(e["pid"], e.get("tid"))] = e["args"]["name"]
-  streams = {k for k, name in threads.items()
-             if name.startswith("Stream") and procs.get(k[0], "").startswith("/device:")}
+  device = {k for k in threads if procs.get(k[0], "").startswith("/device:")}
+  streams = {k for k in device if threads[k].startswith("Stream")}
+  if not streams:  # another naming: every device line but XLA's derived ones
+    streams = {k for k in device if not DERIVED.search(threads[k])}
   kernels = collections.defaultdict(lambda: [0.0, 0])
+  lines = collections.Counter()
   for e in events:
-    if e.get("ph") == "X" and (e.get("pid"), e.get("tid")) in streams:
+    key = (e.get("pid"), e.get("tid"))
+    if e.get("ph") == "X" and key in device:
+      lines[f"{procs[key[0]]} {threads[key]}"] += float(e.get("dur", 0.0))
+    if e.get("ph") == "X" and key in streams:
       k = kernels[re.sub(r"\d+", "N", e.get("name", "?"))[:120]]
       k[0] += float(e.get("dur", 0.0))
       k[1] += 1
   busy = sum(v[0] for v in kernels.values())
   gemm = sum(v[0] for n, v in kernels.items() if GEMM.search(n))
-  return {"kernels": dict(kernels), "busy_us": busy, "gemm_us": gemm, "streams": len(streams)}
+  return {"kernels": dict(kernels), "busy_us": busy, "gemm_us": gemm, "streams": len(streams),
+          "lines": dict(lines)}
 
 
 def format_summary(t: dict, steps: int, top: int = 25) -> str:
@@ -70,6 +79,8 @@ def format_summary(t: dict, steps: int, top: int = 25) -> str:
            f"stream(s); GEMM kernels {per(t['gemm_us']):.1f} ms "
            f"({100 * t['gemm_us'] / max(t['busy_us'], 1e-9):.0f}%), other "
            f"{per(t['busy_us'] - t['gemm_us']):.1f} ms"]
+  for name, us in sorted(t.get("lines", {}).items(), key=lambda kv: -kv[1])[:8]:
+    lines.append(f"  line {per(us):8.1f} ms/step  {name}")
   ranked = sorted(t["kernels"].items(), key=lambda kv: -kv[1][0])[:top]
   for name, (us, n) in ranked:
     lines.append(f"  {per(us):8.2f} ms/step {100 * us / t['busy_us']:5.1f}% x{n // steps:<5d} "

@@ -179,6 +179,14 @@ def test_kernel_times_sum_device_streams_only(tmp_path):
   text = kp.format_summary(t, steps=2)
   assert "device busy 0.5 ms/step" in text and "GEMM kernels 0.3 ms (60%)" in text
   assert "no device streams" in kp.format_summary({"streams": 0}, 1)
+  # a trace whose device lines are not called "Stream ...": every non-derived device line counts
+  renamed = [dict(e, args={"name": "Kernels"}) if e.get("args", {}).get("name", "").startswith(
+      "Stream") else e for e in events]
+  with gzip.open(path, "wt") as f:
+    json.dump({"traceEvents": renamed}, f)
+  t = kp.kernel_times(str(path))
+  assert t["streams"] == 1 and t["busy_us"] == 1000.0
+  assert t["lines"] == {"/device:GPU:0 Kernels": 1000.0, "/device:GPU:0 XLA Ops": 999.0}
 
 
 def test_profile_steps_writes_a_trace_on_cpu(tmp_path):
