@@ -60,6 +60,28 @@ def mode_fields(world: World, fields: dict, mode: str) -> dict:
   return dict(fields, geom_rgba=rgba)
 
 
+def collapse_hidden(visual: jnp.ndarray, geom_body: jnp.ndarray, geom_rgba: jnp.ndarray, d):
+  """Data for the ray cast only: every hidden (alpha 0) visual object geom becomes a point box
+  at its body's origin (geom_xpos = body xpos, geom_xmat = 0, so its scene-BVH box, mesh bounds
+  or box size rotated by xmat, has no extent). The cast skips alpha-0 geoms before it reads their
+  pose, so frames are unchanged; what changes is the refit BVH: parked geoms no longer stretch
+  the boxes of their shown slot-mates' ancestors up to their park height (docs/design.md 5d).
+  Physics never sees this Data. visual: bool [ngeom]; geom_body: int [ngeom]; geom_rgba [ngeom, 4].
+  """
+  hidden = visual & (geom_rgba[:, 3] == 0)
+  xpos = jnp.where(hidden[:, None], d.xpos[geom_body], d.geom_xpos)
+  xmat = jnp.where(hidden[:, None, None], jnp.zeros_like(d.geom_xmat), d.geom_xmat)
+  return d.replace(geom_xpos=xpos, geom_xmat=xmat)
+
+
+def visual_object_geoms(world: World) -> np.ndarray:
+  """bool [ngeom]: the slots' visual geoms (boxes and mesh variants)."""
+  vis = np.zeros(world.m.ngeom, bool)
+  vis[np.asarray(world.ix.mesh_geom).ravel()] = True
+  vis[np.asarray(world.ix.vbox_geom).ravel()] = True
+  return vis
+
+
 def _white_background(rgb, seg):
   return np.where((seg == L.SEG_EMPTY)[..., None], np.uint8(255), rgb)
 
@@ -165,6 +187,8 @@ class WarpRenderer:
         enabled_geom_groups=[scene.GROUP_STATIC, scene.GROUP_OBJECT],
         cam_active=list(CAMERAS), background_color=(1.0, 1.0, 1.0, 1.0), enable_specular=False)
     self._lut = jnp.asarray(np.append(world.ix.geom_seg, np.uint8(L.SEG_EMPTY)))
+    self._visual = jnp.asarray(visual_object_geoms(world))
+    self._geom_body = jnp.asarray(world.m.geom_bodyid)
     # The context lists the active cameras in the order cam_active names them.
     self._cam_index = {c: i for i, c in enumerate(CAMERAS)}
 
@@ -175,8 +199,10 @@ class WarpRenderer:
     w, rc = self.world, self.rc.pytree()
 
     def one(s):  # per env, so only the swapped-in fields are batched (not meshes/textures)
-      mx = w.mx.replace(**mode_fields(w, w.env_fields(s.layout, s.held_rel), mode))
-      d = mjx.refit_bvh(mx, s.data, rc)
+      f = mode_fields(w, w.env_fields(s.layout, s.held_rel), mode)
+      mx = w.mx.replace(**f)
+      d = collapse_hidden(self._visual, self._geom_body, f["geom_rgba"], s.data)
+      d = mjx.refit_bvh(mx, d, rc)
       rgb, _, seg, _ = mjx.render_with_segmentation(mx, d, rc)
       return rgb, seg
 
