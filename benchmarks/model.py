@@ -3,7 +3,7 @@
     python -m benchmarks.model                                 # GPU: VIMA 200M, 92M, 20M, batch 128
     python -m benchmarks.model --lm minilm --lm-path cache/minilm   # the pretrained MiniLM weights
     python -m benchmarks.model --sizes 2M --batch 2 --quick --iters 2 --max-seconds 120  # CPU check
-    python -m benchmarks.model --sizes 200M --dropout threefry,rbg,unsafe_rbg,off   # dropout A/B
+    python -m benchmarks.model --sizes 200M --dropout threefry,rbg,off,unsafe_rbg   # dropout A/B
 
 The batch has the training pipeline's shapes (train/configs/base.py): `--steps` steps of
 `--objects` object slots per view (Q = 2 * objects tokens per step, 9 = MAX_OBJECTS + one
@@ -26,7 +26,7 @@ Dropout (`--dropout`, comma list, run in that order; default `threefry`, i.e. wh
 before `config.prng_impl`): every variant times the same forward+backward step of the same model,
 params and batch, compiled on its own, with dropout (p = model.dropout on the controller, the
 LM's config on the LM) drawn from `jax.random.key(1, impl=...)`: `threefry` (threefry2x32, jax's
-default), `rbg` / `unsafe_rbg` (XLA RngBitGenerator bits; train.train_lib.PRNG_IMPLS); `off` is
+default), `rbg` / `unsafe_rbg` (XLA RngBitGenerator bits; train.prng); `off` is
 deterministic=True (no dropout at all: the floor the RNG choice can reach). The variant is the
 row config's `dropout` field (so benchmarks.summary keeps them apart), together with
 `random_bits_per_step` (elements of random bits the step draws; 0 for `off`). Matmul FLOPs are
@@ -185,7 +185,7 @@ def parse_dropout(text: str) -> list[str]:
 
 def dropout_key(variant: str, seed: int = 1):
   """The benchmark's dropout key of `variant` (`off`: a threefry key the step ignores)."""
-  from train.train_lib import prng_key
+  from train.prng import prng_key  # jax only: no training stack imported
   return prng_key(seed, "threefry" if variant == "off" else variant)
 
 

@@ -7,9 +7,9 @@ checkpoints and logs around them:
 * data-parallel over every device of every process: a 1-D `Mesh` ("data"), the batch sharded on its
   leading axis, the state replicated; `jax.distributed.initialize` when `config.distributed.enabled`;
 * the dropout key of step s is fold_in(fold_in(key(seed, impl), 2), s) with impl =
-  `config.prng_impl` (`PRNG_IMPLS`; the parameters always come from the default threefry
-  key(seed)), and the data of step s is a function of (seed, s): nothing random is stored in a
-  checkpoint, so a resumed run reproduces an uninterrupted one.
+  `config.prng_impl` (`train.prng.PRNG_IMPLS`; the parameters always come from the default
+  threefry key(seed)), and the data of step s is a function of (seed, s): nothing random is stored
+  in a checkpoint, so a resumed run reproduces an uninterrupted one.
 """
 from __future__ import annotations
 
@@ -32,31 +32,8 @@ from models import language
 from train import checkpoints, input_pipeline, optim
 from train.param_init import fast_init
 from train.configs import base
+from train.prng import PRNG_IMPLS, check_prng_impl, prng_key  # noqa: F401 (re-exported)
 from train.metrics_writer import MetricsWriter
-
-
-# config.prng_impl -> jax PRNG implementation of the dropout key. "threefry" (jax's default) keeps
-# runs bit-identical to those before the field existed; "rbg" / "unsafe_rbg" draw the dropout bits
-# with XLA's RngBitGenerator (Philox on GPU), far cheaper than threefry's hash rounds (t5x and
-# big_vision use them for this). rbg: split / fold_in still go through threefry (well-defined key
-# derivation); unsafe_rbg: those too are RngBitGenerator-based (no guarantee of independence). Both
-# rbg streams are fixed for a given jax/XLA version, backend and sharding, so resume stays exact, but
-# may change across them (threefry does not).
-PRNG_IMPLS = {"threefry": "threefry2x32", "rbg": "rbg", "unsafe_rbg": "unsafe_rbg"}
-
-
-def check_prng_impl(impl: str) -> str:
-  """`impl` if it names a `PRNG_IMPLS` entry, else ValueError naming them (no jax call: safe
-  before jax.distributed.initialize)."""
-  if impl not in PRNG_IMPLS:
-    raise ValueError(f"unknown PRNG implementation {impl!r} (config.prng_impl); valid: "
-                     f"{sorted(PRNG_IMPLS)}")
-  return impl
-
-
-def prng_key(seed: int, impl: str = "threefry"):
-  """jax.random.key(seed) of the named implementation (a `PRNG_IMPLS` key)."""
-  return jax.random.key(seed, impl=PRNG_IMPLS[check_prng_impl(impl)])
 
 
 def dropout_key(config):

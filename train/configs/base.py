@@ -79,8 +79,8 @@ def make_config(model: str = "vima", size: str = "2M", quick: bool = False) -> m
   c.max_train_seconds = 0.0  # >0: wall-time budget from the start of the run; then a final
   # evaluation and checkpoint (a rerun resumes from there)
   c.seed = 0  # init, dropout, data order and augmentation all derive from (seed, step)
-  c.prng_impl = "threefry"  # dropout-key PRNG (train_lib.PRNG_IMPLS): threefry (jax default,
-  # bit-identical to older runs) | rbg | unsafe_rbg (XLA RngBitGenerator: cheaper dropout bits on GPU)
+  c.prng_impl = "threefry"  # dropout-key PRNG (train.prng.PRNG_IMPLS): threefry (jax default,
+  # bit-identical to older runs) | rbg | unsafe_rbg (XLA RngBitGenerator: cheaper bits on GPU)
   # ---- evaluation, checkpoints, logs
   c.eval_every = 1000  # validation action-accuracy every N steps (and at the end)
   c.eval_batches = 0  # 0 = the whole held-out split
