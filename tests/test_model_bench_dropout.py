@@ -135,7 +135,7 @@ def dataset(tmp_path_factory):
   return str(root)
 
 
-@pytest.mark.slow  # three tiny runs with their inits and compiles: 218 s on the shared CPU
+@pytest.mark.slow  # three tiny runs with their inits and compiles: 105-218 s on the shared CPU
 def test_resume_with_rbg_dropout_matches_uninterrupted(dataset, tmp_path):
   import tiny_train  # tests/tiny_train.py
   quiet = lambda *_: None
