@@ -180,11 +180,11 @@ def test_traced_invalid_kind_starts_done_and_failed(warp_world, warp_runs):
   act = dict(act, pose0_position=act["pose0_position"].at[2].set(jnp.array([0.55, 0.2])))
   cfg = P.with_model(P.PrimitiveConfig(), warp_world.m, warp_world.ix.arm_dof)
   start = jax.jit(jax.vmap(lambda s, a, k: P._start_mixed(warp_world, cfg, s, a, k)))
-  (pp, pu, is_push), ok, c0 = start(warp_runs["state"], act, jnp.array([P.PICK, P.PUSH, 7]))
-  np.testing.assert_array_equal(ok, [True, True, False])
+  plan, c0 = start(warp_runs["state"], act, jnp.array([P.PICK, P.PUSH, 7]))
+  np.testing.assert_array_equal(plan.ok, [True, True, False])
   np.testing.assert_array_equal(c0.done, [False, False, True])
   np.testing.assert_array_equal(c0.failed, [False, False, True])
-  np.testing.assert_array_equal(is_push, [False, True, False])
+  np.testing.assert_array_equal(plan.is_push, [False, True, False])
   # The home tip (0.312 m) lies between the push cap (0.31) and the pick-place cap (0.32): the
   # push env starts at its cap, the pick env at the tip: each got its own kind's controller.
   cfg = P.PrimitiveConfig()

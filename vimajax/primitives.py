@@ -204,9 +204,10 @@ def batch_contacts(world, states):
   return jax.vmap(world.contacts)(states)
 
 
-def _tick(world, cfg, control, plan, st, c, freeze: bool, contacts=None):
-  """One control + physics step of one env; `control(cfg, plan, c, sense)` is the kind's
-  controller. With `freeze`, an env already done is left as is."""
+def _tick(world, cfg, kind, plan, st, c, freeze: bool, contacts=None):
+  """One control + physics step of one env (kind: a KINDS name, or "mixed" with a MixedPlan).
+  With `freeze`, an env already done is left as is."""
+  control = _CONTROLS[kind]
   sn = sense(world, st, contacts)
   c2, ctrl, att, slot, rel = control(cfg, plan, c, sn)
   st2 = world.step(_suction(world, st, att, slot, rel), ctrl)
@@ -217,11 +218,10 @@ def _tick(world, cfg, control, plan, st, c, freeze: bool, contacts=None):
   return _merge(st2, st, ~on), jax.tree_util.tree_map(lambda a, b: jnp.where(on, a, b), c2, c)
 
 
-def _finish(world, cfg, ok, state0, st, c):
-  """Resets an env whose physics went non-finite; the info. ok: the plan's `ok`.
-  -> (WorldState, PrimitiveInfo)."""
+def _finish(world, cfg, plan, state0, st, c):
+  """Resets an env whose physics went non-finite; the info. -> (WorldState, PrimitiveInfo)."""
   sn = sense(world, st)
-  bad = sn.bad | (c.failed & ok)  # a NaN met inside the loop: that env is reset
+  bad = sn.bad | (c.failed & plan.ok)  # a NaN met inside the loop: that env is reset
   fresh = world.reset(state0.layout, world_id=state0.world_id)
   st = _merge(st, fresh, bad)
   info = PrimitiveInfo(settled=sn.speed < cfg.settle_speed, failed=c.failed | ~c.done | sn.bad,
@@ -244,16 +244,14 @@ def run(world, state, action: dict, kind: str = "pick_place",
     raise ValueError(f"unknown loop {loop!r}; valid: while, scan")
   cfg = with_model(cfg, world.m, world.ix.arm_dof)
   plan, c0 = _start(world, cfg, kind, state, action)
-  control = KINDS[kind][1]
   if loop == "while":
     st, c = jax.lax.while_loop(lambda x: _live(cfg, x[1]),
-                               lambda x: _tick(world, cfg, control, plan, *x, freeze=False),
+                               lambda x: _tick(world, cfg, kind, plan, *x, freeze=False),
                                (state, c0))
   else:
-    (st, c), _ = jax.lax.scan(
-        lambda x, _: (_tick(world, cfg, control, plan, *x, freeze=True), None),
-        (state, c0), None, length=cfg.max_steps)
-  return _finish(world, cfg, plan.ok, state, st, c)
+    (st, c), _ = jax.lax.scan(lambda x, _: (_tick(world, cfg, kind, plan, *x, freeze=True), None),
+                              (state, c0), None, length=cfg.max_steps)
+  return _finish(world, cfg, plan, state, st, c)
 
 
 @full_precision
@@ -266,16 +264,16 @@ def batch_run(world, states, actions: dict, kind: str = "pick_place",
     raise ValueError(f"unknown primitive {kind!r}; valid: {', '.join(KINDS)}")
   cfg = with_model(cfg, world.m, world.ix.arm_dof)
   plan, c0 = jax.vmap(lambda s, a: _start(world, cfg, kind, s, a))(states, actions)
-  return _batch_loop(world, cfg, KINDS[kind][1], plan, plan.ok, states, c0)
+  return _batch_loop(world, cfg, kind, plan, states, c0)
 
 
-def _batch_loop(world, cfg, control, plan, ok, states, c0):
+def _batch_loop(world, cfg, kind, plan, states, c0):
   """The while_loop of a batch (leading axis N) over a vmapped `_tick`, until every env is done;
   then `_finish` per env. -> (WorldState [N], PrimitiveInfo [N])."""
-  tick = jax.vmap(lambda p, s, c, m: _tick(world, cfg, control, p, s, c, True, m))
+  tick = jax.vmap(lambda p, s, c, m: _tick(world, cfg, kind, p, s, c, True, m))
   st, c = jax.lax.while_loop(lambda x: jnp.any(_live(cfg, x[1])),
                              lambda x: tick(plan, *x, batch_contacts(world, x[0])), (states, c0))
-  return jax.vmap(lambda k, s0, s, cc: _finish(world, cfg, k, s0, s, cc))(ok, states, st, c)
+  return jax.vmap(lambda p, s0, s, cc: _finish(world, cfg, p, s0, s, cc))(plan, states, st, c)
 
 
 # ------------------------------------------------------------------------------------ mixed kinds
@@ -284,24 +282,36 @@ def _select(take, a, b):
   return jax.tree_util.tree_map(lambda x, y: jnp.where(take, x, y), a, b)
 
 
-def _control_mixed(cfg, plans, c, sn):
+@struct.dataclass
+class MixedPlan:
+  """Both plans of one env and its kind (`batch_run_mixed`)."""
+  pick: Plan  # the pick-place plan
+  push: Plan  # the push plan
+  is_push: jnp.ndarray  # bool [] the env runs the push
+  ok: jnp.ndarray  # bool [] its own kind's plan is ok (and the kind is PICK or PUSH)
+
+
+def _control_mixed(cfg, plan: MixedPlan, c, sn):
   """One control step of an env of either kind: both controllers run, the env's own kind's output
-  is kept (plans: (pick-place Plan, push Plan, is_push bool [])). The push controller never
-  attaches, so a push env's suction stays off exactly as under `batch_run(..., "push")`."""
-  pp, pu, is_push = plans
-  return _select(is_push, control_push(cfg, pu, c, sn), control_pick_place(cfg, pp, c, sn))
+  is kept. The push controller never attaches, so a push env's suction stays off exactly as
+  under `batch_run(..., "push")`."""
+  return _select(plan.is_push, control_push(cfg, plan.push, c, sn),
+                 control_pick_place(cfg, plan.pick, c, sn))
+
+
+_CONTROLS = {"pick_place": control_pick_place, "push": control_push, "mixed": _control_mixed}
 
 
 def _start_mixed(world, cfg, state, action, kind):
   """Both plans of one env and the initial controller of its kind; a kind other than PICK / PUSH
-  starts done and failed (it stands still). -> ((Plan, Plan, is_push), ok bool [], Ctrl)."""
+  starts done and failed (it stands still). -> (MixedPlan, Ctrl)."""
   pp, cp = _start(world, cfg, "pick_place", state, action)
   pu, cu = _start(world, cfg, "push", state, action)
   is_push = kind == PUSH
   valid = is_push | (kind == PICK)
   c0 = _select(is_push, cu, cp)
   c0 = c0.replace(done=c0.done | ~valid, failed=c0.failed | ~valid)
-  return (pp, pu, is_push), jnp.where(is_push, pu.ok, pp.ok) & valid, c0
+  return MixedPlan(pp, pu, is_push, jnp.where(is_push, pu.ok, pp.ok) & valid), c0
 
 
 def kind_ids(kinds) -> jnp.ndarray:
@@ -338,9 +348,8 @@ def batch_run_mixed(world, states, actions: dict, kinds,
   if kinds.shape != (n,):
     raise ValueError(f"kinds must have shape ({n},) (one per env); got {kinds.shape}")
   cfg = with_model(cfg, world.m, world.ix.arm_dof)
-  plans, ok, c0 = jax.vmap(lambda s, a, k: _start_mixed(world, cfg, s, a, k))(
-      states, actions, kinds)
-  return _batch_loop(world, cfg, _control_mixed, plans, ok, states, c0)
+  plan, c0 = jax.vmap(lambda s, a, k: _start_mixed(world, cfg, s, a, k))(states, actions, kinds)
+  return _batch_loop(world, cfg, "mixed", plan, states, c0)
 
 
 def pick_place(world, state, action: dict, cfg: PrimitiveConfig = PrimitiveConfig(),
