@@ -9,7 +9,9 @@ Each object slot i is a free body `obj{i}` carrying
 * one visual mesh geom `obj{i}_mesh{v}` per entry of `MESH_VARIANTS` (object type, height scale),
   sharing mesh assets across slots. An env shows at most one of them per slot.
 Per env, geoms are shown or hidden by data only (geom_rgba alpha 0 + parked geom_pos); textures are
-materials (one per image texture) chosen with geom_matid, colours go into geom_rgba.
+materials (one per image texture) chosen with geom_matid, colours go into geom_rgba. For its ray
+cast only, WarpRenderer turns hidden visual geoms into point boxes at their body
+(`render.collapse_hidden`, docs/design.md 5d); simulated parking is unchanged.
 
 `build()` returns the compiled model and a `SceneIndex` of static numpy ids (cached per process).
 """
