@@ -160,6 +160,34 @@ def test_mixed_loop_matches_separate_loops_on_mjx_jax():
   _check_iterations(r)
 
 
+def test_physics_executor_runs_one_loop_with_the_same_result(warp_world, warp_runs):
+  """`PhysicsExecutor.execute_info` with both end effectors in use: the kinds come from the
+  layouts' end effectors, a non-live env gets a NaN action (stands still, `failed` masked), and
+  the live envs end exactly as under the two separate loops."""
+  from flax import struct
+  from vimajax import rollout as R
+  from vimajax.tasks.base import Action
+
+  @struct.dataclass
+  class Ep:  # the only Episode field the executor reads
+    layout: L.Layout
+
+  lay, act = _inputs()
+  act = dict(act, pose0_position=act["pose0_position"].at[2].set(jnp.array([0.55, 0.2])))
+  ex = R.PhysicsExecutor(warp_world)
+  assert L.SUCTION in ex.ees and L.SPATULA in ex.ees
+  live = jnp.array([True, True, False])
+  with _counting_loop_iterations() as n:
+    es, flags, failed = jax.jit(lambda es, a: ex.execute_info(
+        es, Ep(lay), Action(**a), live, jnp.zeros(N), lambda e, s, p, q: s + 1))(
+            warp_runs["state"], act)
+    n = len(n)
+  np.testing.assert_array_equal(np.asarray(es.data.qpos), np.asarray(warp_runs["sep"].data.qpos))
+  np.testing.assert_array_equal(failed, [False, False, False])
+  np.testing.assert_array_equal(flags, [1, 1, 0])  # the check ran; a non-live env keeps its state
+  assert n == int(warp_runs["mix_info"].steps.max())
+
+
 def test_bad_kinds_name_the_choices(warp_world):
   lay, act = _inputs()
   with pytest.raises(ValueError, match="pick_place, push"):
