@@ -6,7 +6,7 @@
 Under the hood everything is a batch: the compiled programs of `vimajax.env_programs` (compiled
 once per tasks / configs / executor / backend) serve every env of a task set, and a single env is a
 batch of one. A step is vmapped per-env task code around a batch-level executor (the physics one
-is `vimajax.rollout.PhysicsExecutor`, `primitives.batch_run`), the form MJX-Warp needs; with
+is `vimajax.rollout.PhysicsExecutor`, `primitives.batch_run` or `batch_run_mixed`), the form MJX-Warp needs; with
 `MJX_WARP_ENABLED=true` backend="warp" also runs on the CPU (tests/test_env_warp.py). Observations and prompt images are drawn on the host with
 `vimajax.render.CpuRenderer` (every backend; the GPU batch renderer is not wired in yet) and put in
 VIMA's structure by `vimajax.env_obs`. Names, partitions, the action space and the errors live in

@@ -4,7 +4,8 @@ The task functions (`vimajax.tasks`, dispatched by a `vimajax.rollout.TaskSet`) 
 are pure functions on ONE env, batched by the vmaps of `Programs` (the physics executor alone
 takes the batch: see `Programs`) and compiled once per (tasks, configs, executor, backend);
 `programs` caches them, so every env made for a task set shares them. Executors: "physics"
-(`vimajax.rollout.PhysicsExecutor`: `vimajax.primitives.batch_run` in the MJX world, JAX or Warp;
+(`vimajax.rollout.PhysicsExecutor`: `vimajax.primitives.batch_run` / `batch_run_mixed` in the MJX
+world, JAX or Warp;
 a failed primitive is reported as a timeout) or "kinematic" (`vimajax.tasks.kinematic.execute`,
 idealised, no physics).
 """
@@ -84,8 +85,8 @@ class Programs:
   MJX-Warp needs (its contact buffer is shared by all worlds, so a per-env while_loop / cond over
   physics cannot run under vmap): the executor sees the batch, the task's evaluation after it is
   vmapped per env. Physics: `vimajax.rollout.PhysicsExecutor` (the eval rollout's executor:
-  `primitives.batch_run` pick-place, then push; an env takes part in the primitive of its end
-  effector only, the others, and envs stepped with no action, get a NaN action and stand still),
+  one `primitives.batch_run_mixed` loop when both end effectors are in use, in which each env runs
+  the primitive of its end effector; envs stepped with no action get a NaN action and stand still),
   the same program on both backends. Kinematic: the per-env `vimajax.tasks.kinematic.execute`,
   vmapped.
   """
