@@ -95,6 +95,7 @@ def test_dropout_key_is_derived_from_seed_and_impl():
 
 
 # ----------------------------------------------------------------------------- end to end
+@pytest.mark.slow  # ~55 s on the 2-core CI; test_model_benchmark_budget_skips_later_variants runs variants too
 def test_model_benchmark_variants_end_to_end(tmp_path, capsys):
   out = tmp_path / "rows.csv"
   bm.main(TINY_ARGS + ["--dropout", "rbg,off", "--results", str(out), "--profile",
