@@ -112,22 +112,30 @@ def _sub_jaxprs(params):
         yield x
 
 
+def _jaxpr_total(jaxpr, count) -> int:
+  """Sum of count(eqn) over a jaxpr, nested calls included (scan bodies times their length; a
+  while loop's body counted once; cond: the largest branch)."""
+  total = 0
+  for eqn in jaxpr.eqns:
+    if eqn.primitive.name == "cond":
+      total += max(_jaxpr_total(b.jaxpr, count) for b in eqn.params["branches"])
+    else:
+      mult = eqn.params.get("length", 1) if eqn.primitive.name == "scan" else 1
+      total += count(eqn) + mult * sum(_jaxpr_total(j, count) for j in _sub_jaxprs(eqn.params))
+  return total
+
+
+def _eqn_matmul_flops(eqn) -> int:
+  name = eqn.primitive.name
+  if name == "dot_general":
+    return _dot_flops(eqn)
+  return _conv_flops(eqn) if name == "conv_general_dilated" else 0
+
+
 def jaxpr_matmul_flops(jaxpr) -> int:
   """2*M*N*K over every dot_general / conv_general_dilated of a jaxpr, nested calls included
   (scan bodies times their length; a while loop's body counted once; cond: the largest branch)."""
-  total = 0
-  for eqn in jaxpr.eqns:
-    name = eqn.primitive.name
-    if name == "dot_general":
-      total += _dot_flops(eqn)
-    elif name == "conv_general_dilated":
-      total += _conv_flops(eqn)
-    elif name == "cond":
-      total += max(jaxpr_matmul_flops(b.jaxpr) for b in eqn.params["branches"])
-    else:
-      mult = eqn.params.get("length", 1) if name == "scan" else 1
-      total += mult * sum(jaxpr_matmul_flops(j) for j in _sub_jaxprs(eqn.params))
-  return total
+  return _jaxpr_total(jaxpr, _eqn_matmul_flops)
 
 
 def matmul_flops_by_module(jaxpr, depth: int = 3) -> dict:
@@ -143,7 +151,7 @@ def matmul_flops_by_module(jaxpr, depth: int = 3) -> dict:
         stack = str(eqn.source_info.name_stack)
         path = re.sub(r"\w+\(", "", stack).replace(")", "")
         key = "/".join([p for p in path.split("/") if p][:depth])
-        flops = _dot_flops(eqn) if name == "dot_general" else _conv_flops(eqn)
+        flops = _eqn_matmul_flops(eqn)
         out[(key, "bwd" if "transpose(" in stack else "fwd")] += mult * flops
       elif name == "cond":
         walk(max((b.jaxpr for b in eqn.params["branches"]), key=jaxpr_matmul_flops), mult)
@@ -159,17 +167,8 @@ def matmul_flops_by_module(jaxpr, depth: int = 3) -> dict:
 def jaxpr_random_bits(jaxpr) -> int:
   """Elements of random bits drawn by a jaxpr (random_bits outputs; nested calls as in
   jaxpr_matmul_flops)."""
-  total = 0
-  for eqn in jaxpr.eqns:
-    name = eqn.primitive.name
-    if name == "random_bits":
-      total += math.prod(eqn.outvars[0].aval.shape)
-    elif name == "cond":
-      total += max(jaxpr_random_bits(b.jaxpr) for b in eqn.params["branches"])
-    else:
-      mult = eqn.params.get("length", 1) if name == "scan" else 1
-      total += mult * sum(jaxpr_random_bits(j) for j in _sub_jaxprs(eqn.params))
-  return total
+  return _jaxpr_total(jaxpr, lambda e: math.prod(e.outvars[0].aval.shape)
+                      if e.primitive.name == "random_bits" else 0)
 
 
 def parse_dropout(text: str) -> list[str]:
