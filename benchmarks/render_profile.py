@@ -63,6 +63,26 @@ def _visual_geoms(world: World) -> tuple[np.ndarray, np.ndarray]:
   return vis, rest
 
 
+def _context(w: World, num_envs: int, mjm=None, **kw):
+  """The render context WarpRenderer uses (front + top, RGB + seg), from `mjm` (default: the
+  world's model) and with `kw` overriding its settings."""
+  from mujoco import mjx
+  from vimajax import render as R
+  base = dict(cam_res=(R.WIDTH, R.HEIGHT), render_rgb=True, render_depth=False, render_seg=True,
+              use_textures=True, use_shadows=False, cam_active=list(R.CAMERAS),
+              enabled_geom_groups=[R.scene.GROUP_STATIC, R.scene.GROUP_OBJECT],
+              background_color=(1.0, 1.0, 1.0, 1.0), enable_specular=False)
+  return mjx.create_render_context(w.m if mjm is None else mjm, nworld=num_envs, **(base | kw))
+
+
+def _env0_and_replicated(state, num_envs: int):
+  """(env 0's unbatched state, the batch with env 0 in every env)."""
+  batched = lambda x: x.ndim > 0 and x.shape[0] == num_envs
+  s0 = jax.tree.map(lambda x: x[0] if batched(x) else x, state)
+  replicated = jax.tree.map(lambda x: jnp.broadcast_to(x[:1], x.shape) if batched(x) else x, state)
+  return s0, replicated
+
+
 def profile_render(world: World, state, num_envs: int, reps: int, cfg: dict):
   """Times every variant at `num_envs` (= the batch of `state`) and appends a row each."""
   from mujoco import mjx
@@ -72,12 +92,7 @@ def profile_render(world: World, state, num_envs: int, reps: int, cfg: dict):
   vis, rest = _visual_geoms(w)
   vis_j, rest_j = jnp.asarray(vis), jnp.asarray(rest)
 
-  def ctx(mjm=None, **kw):
-    base = dict(cam_res=(R.WIDTH, R.HEIGHT), render_rgb=True, render_depth=False, render_seg=True,
-                use_textures=True, use_shadows=False, cam_active=list(R.CAMERAS),
-                enabled_geom_groups=[R.scene.GROUP_STATIC, R.scene.GROUP_OBJECT],
-                background_color=(1.0, 1.0, 1.0, 1.0), enable_specular=False)
-    return mjx.create_render_context(w.m if mjm is None else mjm, nworld=num_envs, **(base | kw))
+  ctx = lambda mjm=None, **kw: _context(w, num_envs, mjm, **kw)
 
   def fields(s, unpark=False):
     f = R.mode_fields(w, w.env_fields(s.layout, s.held_rel), "obs")
@@ -101,8 +116,7 @@ def profile_render(world: World, state, num_envs: int, reps: int, cfg: dict):
     return lambda st: jax.vmap(one)(st)
 
   # Models the BVH-layout contexts are built from.
-  batched = lambda x: x.ndim > 0 and x.shape[0] == num_envs
-  s0 = jax.tree.map(lambda x: x[0] if batched(x) else x, state)
+  s0, replicated = _env0_and_replicated(state, num_envs)
   f0 = jax.device_get(fields(s0))
   m_rest = copy.deepcopy(w.m)
   m_rest.geom_pos[vis] = rest[vis]
@@ -110,7 +124,6 @@ def profile_render(world: World, state, num_envs: int, reps: int, cfg: dict):
   _write_env(m_env0, f0, s0.data.qpos)
   m_lean = copy.deepcopy(m_env0)
   m_lean.geom_group[vis & (np.asarray(f0["geom_rgba"])[:, 3] == 0)] = HIDDEN_GROUP
-  replicated = jax.tree.map(lambda x: jnp.broadcast_to(x[:1], x.shape) if batched(x) else x, state)
 
   rc_full = ctx()
   rcs = dict(rgb=ctx(render_seg=False), flat=ctx(use_textures=False),
@@ -190,12 +203,7 @@ def layout_variants(w: World, state, num_envs: int, reps: int, names=None, cfg=N
   from mujoco import mjx
   from vimajax import render as R
 
-  def ctx(mjm):
-    return mjx.create_render_context(
-        mjm, nworld=num_envs, cam_res=(R.WIDTH, R.HEIGHT), render_rgb=True, render_depth=False,
-        render_seg=True, use_textures=True, use_shadows=False, cam_active=list(R.CAMERAS),
-        enabled_geom_groups=[R.scene.GROUP_STATIC, R.scene.GROUP_OBJECT],
-        background_color=(1.0, 1.0, 1.0, 1.0), enable_specular=False)
+  ctx = lambda mjm: _context(w, num_envs, mjm)
 
   def cast(rc, how="keep"):
     park = _park_override(w, how)
@@ -210,10 +218,8 @@ def layout_variants(w: World, state, num_envs: int, reps: int, names=None, cfg=N
     return lambda st: jax.vmap(one)(st)
 
   vis, rest = _visual_geoms(w)
-  batched = lambda x: x.ndim > 0 and x.shape[0] == num_envs
-  s0 = jax.tree.map(lambda x: x[0] if batched(x) else x, state)
+  s0, replicated = _env0_and_replicated(state, num_envs)
   f0 = jax.device_get(R.mode_fields(w, w.env_fields(s0.layout, s0.held_rel), "obs"))
-  replicated = jax.tree.map(lambda x: jnp.broadcast_to(x[:1], x.shape) if batched(x) else x, state)
   models = {}
 
   def model(key):
