@@ -4,8 +4,9 @@ views and zarr writing) at several batch sizes, with a profile split.
     python -m benchmarks.gen --num-envs 512,4096,16384 --max-seconds 240          # GPU (warp)
     python -m benchmarks.gen --backend warp --num-envs 4 --max-seconds 300 --tasks rotate  # CPU smoke
 
-Per batch size N (each with its own source, i.e. compiled programs and warp buffers for N):
-1. warm-up: one source call of N mixed-task requests (compile + run) -> `compile_s`; with
+Per batch size N and queue Q (`--queue`, episodes per env slot per call; each pair with its own
+source, i.e. compiled programs and warp buffers for N):
+1. warm-up: one source call of N x Q mixed-task requests (compile + run) -> `compile_s`; with
    --oracle-split, the same episodes through a kinematic-executor rollout (oracle + task checks,
    no physics; one more compile) -> `oracle_only_s`, so physics ~ rollout - oracle_only_s;
 2. a real `gen.generate` run (fresh directory, same source, compiled programs reused) sized to
@@ -77,11 +78,12 @@ def oracle_only_s(src, requests) -> float:
 
 
 def bench_size(n, *, tasks, partition, backend, executor, store_rgb, budget_s, batches, root,
-               record, oracle_split=False, min_task_success=0.5, seed=0) -> dict:
+               record, oracle_split=False, min_task_success=0.5, seed=0, queue=None) -> dict:
   t_start = time.time()
   cfg = schema.DataConfig(store_rgb=store_rgb)
-  src = gen.make_source("sim", cfg, n, backend, executor)
-  reqs = _requests(tasks, gen.canonical_partition(partition), n, seed, start=10_000_000)
+  src = gen.make_source("sim", cfg, n, backend, executor, queue)
+  cap = src.capacity  # requests per source call: n env slots x the source's queue
+  reqs = _requests(tasks, gen.canonical_partition(partition), cap, seed, start=10_000_000)
   raw, compile_s = _timed(src.generate, reqs)  # compile + one batch
   ok = np.asarray(raw["success"], bool)
   del raw
@@ -104,23 +106,25 @@ def bench_size(n, *, tasks, partition, backend, executor, store_rgb, budget_s, b
     except Exception as e:  # noqa: BLE001 -- a diagnostic; the benchmark goes on without it
       print(f"[gen n={n}] oracle-only timing failed: {type(e).__name__}: {e}", file=sys.stderr)
   left = budget_s - (time.time() - t_start)
-  per_task = max(1, math.floor(n * batches * max(succ, 0.05) * 0.9 / len(tasks)))
+  per_task = max(1, math.floor(cap * batches * max(succ, 0.05) * 0.9 / len(tasks)))
   out = os.path.join(root, f"n{n}")
   shutil.rmtree(out, ignore_errors=True)
   src.timings.clear()
   summ = gen.generate(out, tasks=",".join(tasks), episodes_per_task=per_task, partition=partition,
                       seed=seed, num_envs=n, backend=backend, source="sim", store_rgb=store_rgb,
-                      shard_size=max(32, min(256, n // 16)), progress=False, log=lambda *a: None,
+                      shard_size=max(32, min(256, cap // 16)), progress=False, log=lambda *a: None,
                       executor=executor, source_obj=src, max_seconds=max(1.0, 0.8 * left))
   run = summ["this_run"]
   eps = run["committed_episodes"] / run["wall_s"]
   prof = run["profile"]
   batch_s = prof["source_s"] / max(1, prof.get("source_batches", 1))
   cfg_row = dict(tasks=len(tasks), excluded=sorted(excluded), partition=partition,
-                 executor=src.executor, store_rgb=store_rgb,
-                 per_task=per_task, complete=summ["complete"], shard_size=max(32, min(256, n // 16)),
+                 executor=src.executor, store_rgb=store_rgb, queue=getattr(src, "queue", 1),
+                 capacity=cap,
+                 per_task=per_task, complete=summ["complete"], shard_size=max(32, min(256, cap // 16)),
                  bytes_per_episode=summ["bytes_per_episode"], writers=prof["writers"])
-  row = dict(num_envs=n, backend=src.impl, executor=src.executor, episodes_per_s=eps,
+  row = dict(num_envs=n, queue=getattr(src, "queue", 1), capacity=cap, backend=src.impl,
+             executor=src.executor, episodes_per_s=eps,
              committed=run["committed_episodes"], wall_s=run["wall_s"], compile_s=compile_s,
              batch_s=batch_s, batch_success=succ, oracle_only_s=oracle_s,
              profile=prof, bytes_per_episode=summ["bytes_per_episode"], complete=summ["complete"],
@@ -138,7 +142,7 @@ def bench_size(n, *, tasks, partition, backend, executor, store_rgb, budget_s, b
               "write_wait_s"):
       if k in prof:
         results.append("gen", f"profile_{k}", prof[k], "s", backend=b, num_envs=n, config=cfg_row)
-  print(f"[gen n={n}] {eps:.2f} successful ep/s ({run['committed_episodes']} committed in "
+  print(f"[gen n={n} queue={getattr(src, 'queue', 1)}] {eps:.2f} successful ep/s ({run['committed_episodes']} committed in "
         f"{run['wall_s']:.1f} s); compile {compile_s:.1f} s, batch {batch_s:.2f} s "
         f"(oracle-only {oracle_s:.2f} s), success {succ:.3f}; profile {prof}", flush=True)
   src.close()
@@ -154,6 +158,9 @@ def main(argv=None) -> int:
   p.add_argument("--backend", default="auto", choices=gen.BACKENDS)
   p.add_argument("--executor", default="auto", choices=gen.EXECUTORS)
   p.add_argument("--no-rgb", dest="store_rgb", action="store_false", help="do not store RGB frames")
+  p.add_argument("--queue", default="auto",
+                 help="episodes per env slot per source call, comma-separated to compare (each "
+                      "size runs every value; 'auto': the source's default, 1: lockstep)")
   p.add_argument("--max-seconds", type=float, default=240.0, help="wall budget for all sizes")
   p.add_argument("--batches", type=int, default=3, help="source calls per measured run (at most)")
   p.add_argument("--out-root", default=None, help="where the measured datasets go (then deleted)")
@@ -166,30 +173,34 @@ def main(argv=None) -> int:
   a = p.parse_args(argv)
   try:
     sizes = [int(x) for x in a.num_envs.split(",") if x]
+    queues = [None if q == "auto" else int(q) for q in a.queue.split(",") if q]
+    if not queues or any(q is not None and q < 1 for q in queues):
+      raise ValueError(f"--queue needs 'auto' or integers >= 1, got {a.queue!r}")
     tasks = gen.resolve_tasks(a.tasks, a.partition)
   except (ValueError, gen.GenError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
   root = a.out_root or tempfile.mkdtemp(prefix="vimajax-bench-gen-")
   t0, rows = time.time(), []
-  for i, n in enumerate(sizes):
+  runs = [(n, q) for n in sizes for q in queues]
+  for i, (n, q) in enumerate(runs):
     left = a.max_seconds - (time.time() - t0)
-    share = left / (len(sizes) - i)
+    share = left / (len(runs) - i)
     if left < 30:  # a size that overruns is cut by the caller's hard limit; finished rows stay
-      rows.append(dict(num_envs=n, skipped=f"budget: {left:.0f} s left"))
-      print(f"[gen n={n}] skipped ({left:.0f} s of the budget left)", flush=True)
+      rows.append(dict(num_envs=n, queue=q, skipped=f"budget: {left:.0f} s left"))
+      print(f"[gen n={n} queue={q}] skipped ({left:.0f} s of the budget left)", flush=True)
       continue
     try:
       rows.append(bench_size(n, tasks=tasks, partition=a.partition, backend=a.backend,
                              executor=a.executor, store_rgb=a.store_rgb,
-                             budget_s=max(share, left if i == len(sizes) - 1 else share),
+                             budget_s=max(share, left if i == len(runs) - 1 else share),
                              batches=a.batches, root=root, record=a.record,
                              oracle_split=a.oracle_split,
-                             min_task_success=a.min_task_success))
+                             min_task_success=a.min_task_success, queue=q))
     except Exception as e:  # noqa: BLE001 -- report and go on with the next size
       import traceback
       traceback.print_exc()
-      rows.append(dict(num_envs=n, error=f"{type(e).__name__}: {e}"))
+      rows.append(dict(num_envs=n, queue=q, error=f"{type(e).__name__}: {e}"))
     import gc
     gc.collect()  # the previous size's programs and warp buffers
     if a.json:  # after every size: a stage killed by its time limit keeps what finished

@@ -63,7 +63,8 @@ stage_train() {
 }
 
 stage_gen() {
-  python3 -m benchmarks.gen --num-envs "${GEN_ENVS:-512,4096,16384}" --max-seconds "${GEN_SECONDS:-240}" \
+  python3 -m benchmarks.gen --num-envs "${GEN_ENVS:-512,4096,16384}" --queue "${GEN_QUEUE:-auto}" \
+    --max-seconds "${GEN_SECONDS:-240}" \
     --json "$ART/gen.json"
 }
 stage_oracles() {

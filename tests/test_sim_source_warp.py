@@ -3,7 +3,8 @@ executor on the warp world, observation frames and prompt assets from `render.Wa
 chunks, object views cut on the device. Checks: the oracle succeeds through the real primitives,
 fields have the schema's shapes and dtypes, the device object views equal the host rule on the same
 images bit for bit, the warp segmentation agrees with the CPU renderer's on the reset frame, the
-objects move, and the output is deterministic."""
+objects move, the output is deterministic, and the source's default queue (episode-level continuous
+batching, `vimajax.rollout_queue`) gives the same episodes as lockstep batches."""
 import os
 
 os.environ.setdefault("MJX_WARP_ENABLED", "true")
@@ -94,3 +95,18 @@ def test_deterministic(source, batch):
   for k in schema.SOURCE_FIELDS + ("obj_crop", "asset_crop"):
     np.testing.assert_array_equal(np.asarray(batch[k]), np.asarray(again[k]), err_msg=k)
   assert batch["prompt"] == again["prompt"]
+
+
+def test_queue_gives_the_lockstep_episodes(source):
+  assert source.queue > 1 and source.capacity == 2 * source.queue
+  reqs = REQS + [schema.EpisodeRequest("visual_manipulation", "train", 2, 0),
+                 schema.EpisodeRequest("rotate", "train", 5, 0)]
+  queued = source.generate(reqs)  # 4 episodes through the 2 worlds
+  lock = source.with_queue(1)  # same world and renderer
+  assert lock.capacity == 2 and lock.world is source.world
+  halves = [lock.generate(reqs[:2]), lock.generate(reqs[2:])]
+  assert queued["success"].all()
+  for k in schema.SOURCE_FIELDS + ("obj_crop", "obj_bbox", "asset_crop"):
+    ref = np.concatenate([np.asarray(h[k]) for h in halves])
+    np.testing.assert_array_equal(np.asarray(queued[k]), ref, err_msg=k)
+  assert queued["prompt"] == halves[0]["prompt"] + halves[1]["prompt"]

@@ -36,7 +36,8 @@ from vimajax.data.synthetic import SyntheticSource
 DEFAULT_OUT = "data/vima-small"
 BACKENDS = ("auto", "jax", "warp")
 SOURCES = ("auto", "sim", "synthetic")
-# The simulator source: SIM_HOOK[0].SIM_HOOK[1](cfg, num_envs, backend) -> schema.EpisodeSource.
+# The simulator source: SIM_HOOK[0].SIM_HOOK[1](cfg, num_envs, backend, executor, queue) ->
+# schema.EpisodeSource (executor, queue: None for its defaults).
 SIM_HOOK = ("vimajax.sim_source", "make_episode_source")
 
 
@@ -86,7 +87,9 @@ EXECUTORS = ("auto", "kinematic", "physics")
 
 
 def make_source(name: str, cfg: schema.DataConfig, num_envs: int, backend: str,
-                executor: str = "auto") -> schema.EpisodeSource:
+                executor: str = "auto", queue: int | None = None) -> schema.EpisodeSource:
+  """The episode source `name`; queue: the simulator's episodes per env slot per call (None:
+  its default; `vimajax.sim_source.default_queue`)."""
   if backend not in BACKENDS:
     raise GenError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
   if name not in SOURCES:
@@ -101,9 +104,7 @@ def make_source(name: str, cfg: schema.DataConfig, num_envs: int, backend: str,
         raise
       factory, why = None, f"importing it failed: {type(e).__name__}: {e}"
     if factory is not None:
-      if executor == "auto":
-        return factory(cfg, num_envs, backend)
-      return factory(cfg, num_envs, backend, executor)
+      return factory(cfg, num_envs, backend, None if executor == "auto" else executor, queue)
     if name == "sim":
       raise GenError(f"--source sim is unavailable: {why}; use --source synthetic for test data")
     print(f"vimajax.gen: simulator source unavailable ({why})", file=sys.stderr)
@@ -148,7 +149,7 @@ class _Plan:
     return range(s * self.shard_size, min((s + 1) * self.shard_size, self.total))
 
 
-def _allocate(need, tried, succeeded, next_attempt, num_envs, tasks, partition, seed):
+def _allocate(need, tried, succeeded, next_attempt, capacity, tasks, partition, seed):
   """Requests for this round: per task, enough consecutive attempts for its need at its success rate."""
   want = {}
   for t in tasks:
@@ -156,9 +157,9 @@ def _allocate(need, tried, succeeded, next_attempt, num_envs, tasks, partition, 
       p = (succeeded[t] + 9) / (tried[t] + 10)
       want[t] = math.ceil(need[t] / p) + 1
   total = sum(want.values())
-  if total > num_envs:
-    want = {t: max(1, w * num_envs // total) for t, w in want.items()}
-    while sum(want.values()) > num_envs:
+  if total > capacity:
+    want = {t: max(1, w * capacity // total) for t, w in want.items()}
+    while sum(want.values()) > capacity:
       big = max(want, key=lambda t: (want[t], t))
       want[big] -= 1
   return [schema.EpisodeRequest(t, partition, next_attempt[t] + i, seed)
@@ -170,22 +171,25 @@ def generate(out: str | Path = DEFAULT_OUT, *, tasks: str = "all", episodes_per_
              source: str = "auto", store_rgb: bool = True, shard_size: int = 32,
              progress: bool = True, log=print, executor: str = "auto",
              source_obj: schema.EpisodeSource | None = None,
-             max_seconds: float | None = None, writers: int | None = None) -> dict:
+             max_seconds: float | None = None, writers: int | None = None,
+             queue: int | None = None) -> dict:
   """Generate (or resume) a dataset in `out`; returns the summary dict (also in summary.json).
 
   source_obj: an already built source (benchmarks reuse its compiled programs; its name must match
   `source`'s). max_seconds: stop after the source call that passes this wall time, with every found
   shard committed; the dataset stays incomplete (complete False) and a rerun resumes it.
-  writers: threads packing and writing shards (default min(16, cores - 1))."""
-  if episodes_per_task < 1 or num_envs < 1 or shard_size < 1:
-    raise GenError("episodes_per_task, num_envs and shard_size must be >= 1")
+  writers: threads packing and writing shards (default min(16, cores - 1)). queue: episodes per env
+  slot per source call (None: the source's default); a call takes num_envs x queue requests. The
+  episodes do not depend on num_envs or queue, so a rerun may change them and still resume."""
+  if episodes_per_task < 1 or num_envs < 1 or shard_size < 1 or (queue is not None and queue < 1):
+    raise GenError("episodes_per_task, num_envs, shard_size and queue must be >= 1")
   partition = canonical_partition(partition)
   task_list = resolve_tasks(tasks, partition)
   cfg = schema.DataConfig(store_rgb=store_rgb)
   if source_obj is not None and source_obj.num_envs < num_envs:
     raise GenError(f"source_obj has num_envs={source_obj.num_envs} < {num_envs}")
   src = source_obj if source_obj is not None else make_source(source, cfg, num_envs, backend,
-                                                              executor)
+                                                              executor, queue)
   if src.synthetic:
     log(f"vimajax.gen: using the SYNTHETIC test source ({src.name}): episodes are fake, not simulated")
   identity = {"tasks": task_list, "partition": partition, "episodes_per_task": episodes_per_task,
@@ -208,10 +212,11 @@ def generate(out: str | Path = DEFAULT_OUT, *, tasks: str = "all", episodes_per_
     removed = store.clean_debris(root, manifest)
     if removed:
       log(f"vimajax.gen: removed uncommitted {', '.join(removed)}")
-    manifest["runs"].append({"num_envs": num_envs, "backend": backend, "started": time.time(),
+    manifest["runs"].append({"num_envs": num_envs, "backend": backend, "capacity": src.capacity,
+                             "started": time.time(),
                              "resumed_at_shard": len(manifest["shards"])})
     store.write_json_atomic(root / store.MANIFEST, manifest)
-    return _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, log,
+    return _run(root, manifest, plan, src, cfg, partition, seed, src.capacity, progress, log,
                 max_seconds, writers)
 
 
@@ -266,7 +271,7 @@ class _Committer:
       self.wait_s += time.perf_counter() - t0
 
 
-def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, log, max_seconds=None,
+def _run(root, manifest, plan, src, cfg, partition, seed, capacity, progress, log, max_seconds=None,
          writers=None):
   from tqdm import tqdm
   tasks = plan.tasks
@@ -315,11 +320,11 @@ def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, lo
         t, k = plan.slot(j)
         need[t] += k >= gen_k[t]
         j += 1
-        if j % plan.shard_size == 0 and sum(need.values()) >= num_envs:
+        if j % plan.shard_size == 0 and sum(need.values()) >= capacity:
           break
       for t in tasks:  # successes already found beyond the window are not needed again
         need[t] = max(0, min(need[t], plan.per_task - gen_k[t]))
-      requests = _allocate(need, tried, succeeded, next_attempt, num_envs, tasks, partition, seed)
+      requests = _allocate(need, tried, succeeded, next_attempt, capacity, tasks, partition, seed)
       for t in tasks:
         if tried[t] > 50 * plan.per_task + 1000 and succeeded[t] * 20 < tried[t]:
           raise GenError(f"task {t}: only {succeeded[t]} successes in {tried[t]} attempts; giving up")
@@ -357,7 +362,7 @@ def _run(root, manifest, plan, src, cfg, partition, seed, num_envs, progress, lo
                    "committed_episodes": manifest["num_episodes"] - committed, "attempts": sum(tried.values()), "failed": failed_run,
                    "wall_s": round(wall, 3),
                    "episodes_per_s": round(new_eps / wall, 3) if wall > 0 else None,
-                   "num_envs": num_envs, "backend": src.backend,
+                   "num_envs": src.num_envs, "capacity": capacity, "backend": src.backend,
                    "profile": _profile(src, gen_s, committer)},
       "num_shards": len(manifest["shards"]), "bytes": size,
       "bytes_per_episode": size // max(1, manifest["num_episodes"]),
@@ -394,6 +399,9 @@ def main(argv=None) -> int:
                  help="auto: the simulator when available, else the synthetic test source")
   p.add_argument("--executor", default="auto", choices=EXECUTORS,
                  help="simulator executor (auto: physics on warp / a GPU, else kinematic)")
+  p.add_argument("--queue", type=int, default=None,
+                 help="episodes per env slot per call (default: 4 with physics, capped at 16384 "
+                      "per call; 1 = lockstep batches)")
   p.add_argument("--no-rgb", dest="store_rgb", action="store_false", help="do not store RGB frames")
   p.add_argument("--shard-size", type=int, default=32, help="episodes per shard (commit unit)")
   p.add_argument("--no-progress", dest="progress", action="store_false")
@@ -402,7 +410,7 @@ def main(argv=None) -> int:
     generate(a.out, tasks=a.tasks, episodes_per_task=a.episodes_per_task, partition=a.partition,
              seed=a.seed, num_envs=a.num_envs, backend=a.backend, source=a.source,
              store_rgb=a.store_rgb, shard_size=a.shard_size, progress=a.progress,
-             executor=a.executor)
+             executor=a.executor, queue=a.queue)
   except (GenError, store.DatasetError, schema.SchemaError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2

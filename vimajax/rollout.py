@@ -335,15 +335,22 @@ def make_sampler(taskset: TaskSet):
   return jax.jit(jax.vmap(taskset.sample))
 
 
+def prepared_executor(taskset: TaskSet, executor):
+  """A PhysicsExecutor set up for the task set: its end effectors (`ees`) and the primitive config
+  with the model-derived gains (host work, done once rather than in every trace)."""
+  if isinstance(executor, PhysicsExecutor):
+    from vimajax import primitives as prim
+    ees = tuple(sorted({int(t.ee) for t in taskset.tasks}))
+    w = executor.world
+    cfg = prim.with_model(executor.primitive_config or prim.PrimitiveConfig(), w.m, w.ix.arm_dof)
+    executor = dataclasses.replace(executor, ees=ees, primitive_config=cfg)
+  return executor
+
+
 def make_rollout(taskset: TaskSet, policy: Policy, executor, *, observer=None,
                  include_oracle_goals: bool = False):
   """The batched rollout, compiled once per batch shape: (episodes [B], prompts [B] or None,
   keys [B]) -> Records [B]."""
-  if isinstance(executor, PhysicsExecutor):
-    from vimajax import primitives as prim
-    ees = tuple(sorted({int(t.ee) for t in taskset.tasks}))
-    w = executor.world  # model-derived gains: host work, done here rather than in every trace
-    cfg = prim.with_model(executor.primitive_config or prim.PrimitiveConfig(), w.m, w.ix.arm_dof)
-    executor = dataclasses.replace(executor, ees=ees, primitive_config=cfg)
+  executor = prepared_executor(taskset, executor)
   return jax.jit(functools.partial(batched_rollout, taskset, policy, executor, observer=observer,
                                    include_oracle_goals=include_oracle_goals))

@@ -17,8 +17,12 @@ GPU, else jax. Executors: "kinematic" (idealised pick-place / push, the CPU defa
 
 Only the frames and assets an episode uses are rendered and kept; the image fields of the output are
 `PerEpisode` views that pad one episode on access, so a 16k-env batch fits in host memory.
-Batches are padded to `num_envs` (copies of the last request, discarded) and a program compiled for
-a task set also serves any subset of it; each env's result depends only on its own request.
+A call takes up to `capacity` = num_envs x `queue` requests. With queue > 1 (the physics default,
+`default_queue`) they run through the num_envs env slots of `vimajax.rollout_queue` (a slot whose
+episode ended takes the next request), else in lockstep (`rollout.make_rollout`). Calls are padded
+to `capacity` (copies of the last request: lockstep runs and discards them, the queue never claims
+them) and a program compiled for a task set also serves any subset of it; each episode's result
+depends only on its own request, so the queue does not change the data (tested).
 `timings` accumulates seconds per phase (rollout = oracle + physics, render, host) for benchmarks.
 """
 from __future__ import annotations
@@ -41,6 +45,7 @@ from vimajax.layout import SEG_FIRST_OBJECT
 EXECUTORS = ("kinematic", "physics")
 BACKENDS = ("auto", "jax", "warp")
 VIEW_KEYS = ("bbox", "crop", "mask", "index")
+MAX_CALL_EPISODES = 16384  # cap of the default queue: one call's frames stay in host memory
 
 
 class SimSourceError(ValueError):
@@ -59,6 +64,13 @@ def resolve_impl(backend: str) -> str:
 def default_executor(backend: str) -> str:
   """'physics' on the warp backend or a GPU, else 'kinematic'."""
   return "physics" if resolve_impl(backend) == "warp" or jax.default_backend() == "gpu" else "kinematic"
+
+
+def default_queue(executor: str, num_envs: int) -> int:
+  """Episodes per env slot per call: the physics executor queues (episode-level continuous
+  batching, `vimajax.rollout_queue`) up to 4 per slot and at most 16384 per call (host memory of
+  the rendered frames); the kinematic executor runs lockstep (1)."""
+  return max(1, min(4, MAX_CALL_EPISODES // num_envs)) if executor == "physics" else 1
 
 
 def world_qpos(world, layout, pos, quat):
@@ -125,13 +137,17 @@ class SimSource(schema.EpisodeSource):
   synthetic = False
 
   def __init__(self, cfg: schema.DataConfig, num_envs: int, backend: str = "auto",
-               executor: str | None = None):
+               executor: str | None = None, queue: int | None = None):
     super().__init__(cfg, num_envs, backend)
     self.impl = resolve_impl(backend)
     executor = executor or default_executor(backend)
     if executor not in EXECUTORS:
       raise SimSourceError(f"unknown executor {executor!r}; valid: {', '.join(EXECUTORS)}")
     self.executor = executor
+    self.queue = default_queue(executor, num_envs) if queue is None else int(queue)
+    if self.queue < 1:
+      raise SimSourceError(f"queue must be >= 1 (episodes per env slot per call); got {queue}")
+    self.capacity = num_envs * self.queue
     self.name = f"sim-{executor}"
     self._world = self._renderer = None
     self._programs = {}
@@ -154,6 +170,13 @@ class SimSource(schema.EpisodeSource):
       self._renderer = cls(self.world, self.num_envs, self.cfg)
     return self._renderer
 
+  def with_queue(self, queue: int) -> "SimSource":
+    """A source with another queue on this one's world and renderer (no second MJX-Warp world or
+    render buffers; programs are compiled anew). Close only one of the two."""
+    other = SimSource(self.cfg, self.num_envs, self.backend, self.executor, queue)
+    other._world, other._renderer = self._world, self._renderer
+    return other
+
   def close(self):
     if self._renderer is not None:
       self._renderer.close()
@@ -170,7 +193,13 @@ class SimSource(schema.EpisodeSource):
       from vimajax.policy import oracle_policy
       ts = R.TaskSet(names, level, bonus_steps=0, construction_limit=False)
       ex = R.KinematicExecutor() if self.executor == "kinematic" else R.PhysicsExecutor(self.world)
-      roll = R.make_rollout(ts, oracle_policy(ts), ex, include_oracle_goals=True)
+      if self.queue > 1:
+        from vimajax.rollout_queue import make_queued_rollout
+        roll = make_queued_rollout(ts, oracle_policy(ts), ex, num_envs=self.num_envs,
+                                   include_oracle_goals=True)
+      else:
+        lock = R.make_rollout(ts, oracle_policy(ts), ex, include_oracle_goals=True)
+        roll = lambda eps, prompts, keys, order, count: lock(eps, prompts, keys)
       w = self.world
       qpos = jax.jit(jax.vmap(jax.vmap(functools.partial(world_qpos, w), (None, 0, 0))))
       self._programs[k] = (ts, R.make_sampler(ts), roll, qpos)
@@ -181,8 +210,9 @@ class SimSource(schema.EpisodeSource):
     requests = list(requests)
     if not requests:
       raise SimSourceError("generate needs at least one request")
-    if len(requests) > self.num_envs:
-      raise SimSourceError(f"{len(requests)} requests > num_envs={self.num_envs}")
+    if len(requests) > self.capacity:
+      raise SimSourceError(f"{len(requests)} requests > capacity={self.capacity} (num_envs="
+                           f"{self.num_envs} x queue={self.queue})")
     levels = {r.level for r in requests}
     if len(levels) != 1:
       raise SimSourceError(f"one partition per batch, got levels {sorted(levels)}")
@@ -190,18 +220,20 @@ class SimSource(schema.EpisodeSource):
     names = tuple(sorted({r.task for r in requests}, key=schema.TASK_NAMES.index))
     ts, sampler, roll, qpos_fn = self._program(names, level)
     t0 = time.perf_counter()
-    padded = requests + [requests[-1]] * (self.num_envs - len(requests))
+    n = len(requests)
+    padded = requests + [requests[-1]] * (self.capacity - n)
     keys = jnp.asarray(request_keys([(r.task, r.attempt, r.seed) for r in padded], level))
-    tids = jnp.asarray([ts.task_id(r.task) for r in padded], jnp.int32)
-    eps = sampler(keys, tids)
+    tids = np.asarray([ts.task_id(r.task) for r in padded], np.int32)
+    eps = sampler(keys, jnp.asarray(tids))
     rkeys = jax.vmap(lambda k: jax.random.fold_in(k, 0x5EED))(keys)
-    rec = roll(eps, None, rkeys)
+    from vimajax.rollout_queue import claim_order  # the real requests first, longest limit first
+    order = np.concatenate([claim_order(ts, tids[:n]), np.arange(n, self.capacity, dtype=np.int32)])
+    rec = roll(eps, None, rkeys, jnp.asarray(order), jnp.int32(n))
     qpos = qpos_fn(eps.layout, rec.obj_pos, rec.obj_quat)  # [B, T + 1, nq]
     host = lambda t: jax.tree.map(np.asarray, jax.device_get(t))
     eps, rec, qpos = host(eps), host(rec), np.asarray(qpos)
     t1 = time.perf_counter()
     self.timings["rollout"] += t1 - t0
-    n = len(requests)
     per = [self._plan_one(ts, jax.tree.map(lambda x: x[b], eps), jax.tree.map(lambda x: x[b], rec))
            for b in range(n)]
     t2 = time.perf_counter()
@@ -313,6 +345,7 @@ _IMAGE_FIELDS = ("rgb", "seg", "asset_rgb", "asset_seg")
 
 
 def make_episode_source(cfg: schema.DataConfig, num_envs: int, backend: str = "auto",
-                        executor: str | None = None) -> SimSource:
-  """gen.SIM_HOOK factory: the simulator source (executor None: `default_executor(backend)`)."""
-  return SimSource(cfg, num_envs, backend, executor)
+                        executor: str | None = None, queue: int | None = None) -> SimSource:
+  """gen.SIM_HOOK factory: the simulator source (executor None: `default_executor(backend)`;
+  queue None: `default_queue`)."""
+  return SimSource(cfg, num_envs, backend, executor, queue)

@@ -239,7 +239,8 @@ class EpisodeRequest:
 class EpisodeSource:
   """Interface of an episode source (the simulator rollout, or the synthetic test source).
 
-  `generate(requests)` runs len(requests) <= num_envs episodes and returns a dict with every name in
+  `generate(requests)` runs len(requests) <= capacity episodes (num_envs unless the source queues
+  several episodes per env slot) and returns a dict with every name in
   SOURCE_FIELDS as a numpy array with leading axis B = len(requests) and the per-episode shape of
   `field_specs(cfg)` (padded; 'rgb' is required even when store_rgb is off, since crops are cut from
   it), plus 'prompt': a list of B strings. A source may also return the object-centric fields
@@ -253,6 +254,7 @@ class EpisodeSource:
 
   def __init__(self, cfg: DataConfig, num_envs: int, backend: str = "auto"):
     self.cfg, self.num_envs, self.backend = cfg, num_envs, backend
+    self.capacity = num_envs
 
   def generate(self, requests: "list[EpisodeRequest]") -> dict:
     raise NotImplementedError

@@ -1,0 +1,165 @@
+"""Episode-level continuous batching: R episodes through B env slots in ONE `lax.while_loop`.
+
+`rollout.batched_rollout` runs B episodes in lockstep for `TaskSet.max_steps` scan steps, and every
+step's primitive loop lasts as long as the slowest LIVE env while all B worlds are stepped. In a
+mixed-task batch the slowest env is almost always an 8-step rearrange_then_restore, so a batch
+costs ~max_steps primitives while the 13 training tasks average ~1.7 steps per episode (oracle
+table of 2026-12-14): most of the physics is spent on envs that are already done.
+
+Here each of the B slots holds one episode at a time. Every tick all busy slots act and execute
+one step together (one `executor.execute` over the batch, as in the lockstep rollout); a slot whose
+episode ended writes its outcome at the episode's row and takes the next unclaimed request (a
+fresh `_start`: world reset with the slot's world id, task state, policy carry). The loop ends when
+every request is written. Requests are claimed in `order` (longest step limit first by default,
+which shortens the tail); the first `count` entries of `order` are run, the rest of the R rows are
+padding and stay empty.
+
+Each episode's result depends only on its own request: the same step keys (split of its key into
+`max_steps`), the same reset, the same per-env physics as in `batched_rollout`, so the Records
+equal the lockstep ones on every executed step (tests/test_rollout_queue.py). The fields past an
+episode's last step follow the lockstep convention (success / failure latched, poses frozen,
+acted False); the actions there are zeros (the lockstep rollout leaves garbage).
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vimajax import rollout as R
+from vimajax.tasks import TaskError
+
+
+def _rows(tree, idx):
+  """Rows idx [B] of a per-request tree [R] (None stays None)."""
+  return None if tree is None else jax.tree.map(lambda x: x[idx], tree)
+
+
+def _per_env_predicate(executor):
+  """Tree-path predicate: does this exec-state leaf carry the env axis? (MJX-Warp keeps its
+  contact buffer unbatched, shared by all worlds; `primitive_stream._env_axis`.)"""
+  if isinstance(executor, R.PhysicsExecutor):
+    from vimajax.primitive_stream import _env_axis
+    return _env_axis(executor.world)
+  return lambda path: True
+
+
+def _select(take, new, old, per_env):
+  """Per slot: new where take [B], else old; shared (unbatched) leaves keep old's."""
+  def one(path, n, o):
+    if not per_env(path):
+      return o
+    t = take.reshape(take.shape + (1,) * (o.ndim - take.ndim))
+    return jnp.where(t, n, o)
+  return jax.tree_util.tree_map_with_path(one, new, old)
+
+
+def claim_order(taskset: R.TaskSet, task_ids) -> np.ndarray:
+  """Host: request indices by step limit, longest first (stable), the default `order`."""
+  lim = taskset.limits[np.asarray(taskset.branch_of)[np.asarray(task_ids)]]
+  return np.argsort(-lim, kind="stable").astype(np.int32)
+
+
+def queued_rollout(taskset: R.TaskSet, policy, executor, episodes, prompts, keys, order, count,
+                   *, num_envs: int, observer=None, include_oracle_goals: bool = False) -> R.Records:
+  """R requests (leading axis R of episodes / prompts / keys) through `num_envs` slots.
+
+  order: int32 [R] permutation, the claim order; count: int32 [] how many entries of `order` to
+  run (traced: padding rows cost nothing). -> Records [R] (rows never claimed: zeros)."""
+  if policy.needs_images and observer is None:
+    raise TaskError(f"policy {policy.name!r} needs images: pass an observer")
+  n_req = episodes.task_id.shape[0]
+  b = num_envs
+  if not 1 <= b <= n_req:
+    raise TaskError(f"need 1 <= num_envs <= requests; got num_envs={b}, {n_req} requests")
+  inc, t_max = include_oracle_goals, taskset.max_steps
+  check = taskset.constraint_check
+  per_env = _per_env_predicate(executor)
+  slots = jnp.arange(b, dtype=jnp.int32)
+  limits = jax.vmap(taskset.limit)(episodes.task_id)
+  start = jax.vmap(functools.partial(R._start, taskset, policy, executor, inc))
+  act = jax.vmap(functools.partial(R._act, policy, executor, observer))
+  finish = jax.vmap(functools.partial(R._finish_step, taskset, executor, inc))
+  poses = jax.vmap(executor.poses)
+  step_key = jax.vmap(lambda k, s: jax.random.split(k, t_max)[s])
+  order = jnp.asarray(order, jnp.int32)
+  count = jnp.minimum(jnp.asarray(count, jnp.int32), n_req)
+
+  first = jnp.where(slots < count, order[slots], -1)
+  c0 = start(_rows(episodes, jnp.maximum(first, 0)), _rows(prompts, jnp.maximum(first, 0)), slots)
+  c0 = c0.replace(done=first < 0)  # idle slots are done and stay so
+  p0, q0 = poses(c0.es)
+  drop = lambda rid: jnp.where(rid >= 0, rid, n_req)  # row to write (n_req: dropped)
+  zeros = lambda x, lead: jnp.zeros(lead + x.shape[1:], x.dtype)
+  a_like = jax.eval_shape(lambda: act(_rows(episodes, slots), c0, step_key(keys[:b], c0.steps))[1])
+  out = dict(
+      action=jax.tree.map(lambda x: jnp.zeros((n_req, t_max) + x.shape[1:], x.dtype), a_like),
+      acted=jnp.zeros((n_req, t_max), bool), success=jnp.zeros((n_req, t_max), bool),
+      failure=jnp.zeros((n_req, t_max), bool),
+      obj_pos=zeros(p0, (n_req, t_max + 1)).at[drop(first), 0].set(p0, mode="drop"),
+      obj_quat=zeros(q0, (n_req, t_max + 1)).at[drop(first), 0].set(q0, mode="drop"),
+      succ=jnp.zeros(n_req, bool), fail=jnp.zeros(n_req, bool),
+      steps=jnp.zeros(n_req, jnp.int32))
+  # carry: c (_Carry [B]), rid int32 [B] request of each slot (-1: idle), nxt int32 [] next
+  # position in `order`, out (rows [R]).
+  carry0 = (c0, first, jnp.minimum(count, b), out)
+
+  def body(carry):
+    c, rid, nxt, out = carry
+    rc = jnp.maximum(rid, 0)
+    ep = _rows(episodes, rc)
+    busy = (rid >= 0) & ~c.done
+    pc2, a = act(ep, c, step_key(_rows(keys, rc), c.steps))
+    es2, ts2 = executor.execute(c.es, ep, a, busy, c.ts, check)
+    c2 = finish(ep, c, pc2, es2, ts2, limits[rc])
+    p2, q2 = poses(c2.es)
+    row, t = jnp.where(busy, rid, n_req), c.steps
+    put = lambda o, v: o.at[row, t].set(v, mode="drop")
+    out = dict(out, action=jax.tree.map(put, out["action"], a), acted=put(out["acted"], busy),
+               success=put(out["success"], c2.succ), failure=put(out["failure"], c2.fail),
+               obj_pos=out["obj_pos"].at[row, t + 1].set(p2, mode="drop"),
+               obj_quat=out["obj_quat"].at[row, t + 1].set(q2, mode="drop"))
+    ended = busy & c2.done
+    row_e = jnp.where(ended, rid, n_req)
+    out = dict(out, succ=out["succ"].at[row_e].set(c2.succ, mode="drop"),
+               fail=out["fail"].at[row_e].set(c2.fail, mode="drop"),
+               steps=out["steps"].at[row_e].set(c2.steps, mode="drop"))
+    # ended slots take the next requests in `order`
+    pos = nxt + jnp.cumsum(ended, dtype=jnp.int32) - 1
+    take = ended & (pos < count)
+    new_rid = jnp.where(take, order[jnp.clip(pos, 0, n_req - 1)], -1)
+    fresh = start(_rows(episodes, jnp.maximum(new_rid, 0)),
+                  _rows(prompts, jnp.maximum(new_rid, 0)), slots)
+    c3 = _select(take, fresh, c2, per_env)
+    pf, qf = poses(fresh.es)
+    row_f = jnp.where(take, new_rid, n_req)
+    out = dict(out, obj_pos=out["obj_pos"].at[row_f, 0].set(pf, mode="drop"),
+               obj_quat=out["obj_quat"].at[row_f, 0].set(qf, mode="drop"))
+    rid = jnp.where(ended, new_rid, rid)
+    return c3, rid, nxt + jnp.sum(take, dtype=jnp.int32), out
+
+  out = jax.lax.while_loop(lambda cr: jnp.any(cr[1] >= 0), body, carry0)[-1]
+  # past an episode's last step: latched flags and frozen poses, as in the lockstep scan
+  steps = out["steps"]
+  after = jnp.arange(t_max)[None, :] >= steps[:, None]  # [R, T]
+  succ = jnp.where(after, out["succ"][:, None], out["success"])
+  fail = jnp.where(after, out["fail"][:, None], out["failure"])
+  last = lambda x: jnp.take_along_axis(x, steps[:, None, None, None], axis=1)  # [R, 1, S, k]
+  frozen = (jnp.arange(t_max + 1)[None, :] > steps[:, None])[..., None, None]
+  pos = jnp.where(frozen, last(out["obj_pos"]), out["obj_pos"])
+  quat = jnp.where(frozen, last(out["obj_quat"]), out["obj_quat"])
+  return R.Records(action=out["action"], acted=out["acted"], success=succ, failure=fail,
+                   obj_pos=pos, obj_quat=quat, final_success=out["succ"],
+                   final_failure=out["fail"], steps=steps,
+                   truncated=~out["succ"] & ~out["fail"] & (steps >= limits), limit=limits)
+
+
+def make_queued_rollout(taskset: R.TaskSet, policy, executor, *, num_envs: int, observer=None,
+                        include_oracle_goals: bool = False):
+  """The queued rollout compiled once per (R, num_envs): (episodes [R], prompts [R] or None,
+  keys [R], order int32 [R], count int32 []) -> Records [R]. Executor set-up as `make_rollout`."""
+  executor = R.prepared_executor(taskset, executor)
+  return jax.jit(functools.partial(queued_rollout, taskset, policy, executor, num_envs=num_envs,
+                                   observer=observer, include_oracle_goals=include_oracle_goals))
