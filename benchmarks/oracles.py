@@ -8,8 +8,9 @@ Mode of the peer's measurement (§10): data generation (oracle-only goals includ
 limit = oracle_max_steps after reset); the 13 training tasks with the train pools, the 4 held-out
 tasks with L4's. Per task, episodes are attempts 0, 1, 2, ... of `episode_key(task, level, attempt,
 ORACLE_SEED)` whose sampling succeeded (Episode.ok), until `--seeds` are found (sampling failures
-are counted, "resampled"); each group's tasks run in mixed-task batches of `--num-envs` through
-ONE compiled rollout with the chosen executor. Writes a markdown table (--out), a JSON with every
+are counted, "resampled"); each group's tasks run in mixed-task calls through ONE compiled rollout
+with the chosen executor: `--num-envs` x `--queue` episodes through the `--num-envs` slots of the
+episode queue (`vimajax.rollout_queue`, the physics default) or lockstep batches (`--queue 1`). Writes a markdown table (--out), a JSON with every
 count (--json) and rows to benchmarks/results.csv (--no-record to skip).
 """
 from __future__ import annotations
@@ -106,7 +107,9 @@ def _sample(ts, sampler, level, names, seeds, num_envs):
   return eps, [t for t, _ in order], np.asarray([a for _, a in order]), dict(resampled)
 
 
-def run_group(level, names, *, seeds, num_envs, executor, world, log=print) -> dict:
+def run_group(level, names, *, seeds, num_envs, executor, world, log=print, queue=1) -> dict:
+  """queue > 1: calls of num_envs x queue episodes through the num_envs slots of
+  `vimajax.rollout_queue` (same episodes as lockstep batches of num_envs)."""
   from vimajax import rollout as R
   from vimajax.policy import oracle_policy
   from vimajax.sim_source import request_keys
@@ -117,19 +120,29 @@ def run_group(level, names, *, seeds, num_envs, executor, world, log=print) -> d
   t_sample = time.time() - t0
   all_keys = request_keys([(t, int(a), ORACLE_SEED) for t, a in zip(tasks, attempts)], level)
   ex = R.KinematicExecutor() if executor == "kinematic" else R.PhysicsExecutor(world)
-  roll = R.make_rollout(ts, oracle_policy(ts), ex, include_oracle_goals=True)
-  n = len(tasks)
+  if queue > 1:
+    from vimajax import rollout_queue as Q
+    qroll = Q.make_queued_rollout(ts, oracle_policy(ts), ex, num_envs=num_envs,
+                                  include_oracle_goals=True)
+    tid_all = np.asarray([ts.task_id(t) for t in tasks], np.int32)
+  else:
+    roll = R.make_rollout(ts, oracle_policy(ts), ex, include_oracle_goals=True)
+  n, cap = len(tasks), num_envs * queue
   succ, fail = np.zeros(n, bool), np.zeros(n, bool)
   steps, trunc = np.zeros(n, np.int32), np.zeros(n, bool)
   t_compile, t_run = None, 0.0
-  for s in range(0, n, num_envs):
-    idx = np.arange(s, min(s + num_envs, n))
-    pad = np.concatenate([idx, np.repeat(idx[-1:], num_envs - len(idx))])
+  for s in range(0, n, cap):
+    idx = np.arange(s, min(s + cap, n))
+    pad = np.concatenate([idx, np.repeat(idx[-1:], cap - len(idx))])
     batch = jax.tree.map(lambda x: jnp.asarray(x[pad]), eps)
     keys = jax.vmap(lambda k: jax.random.fold_in(k, 0x5EED))(
         jnp.asarray(all_keys[pad]))
     t = time.time()
-    rec = jax.device_get(roll(batch, None, keys))
+    if queue > 1:
+      order = jnp.asarray(Q.padded_order(ts, tid_all[pad], len(idx)))
+      rec = jax.device_get(qroll(batch, None, keys, order, jnp.int32(len(idx))))
+    else:
+      rec = jax.device_get(roll(batch, None, keys))
     dt = time.time() - t
     if t_compile is None:
       t_compile = dt
@@ -140,7 +153,7 @@ def run_group(level, names, *, seeds, num_envs, executor, world, log=print) -> d
     fail[idx] = np.asarray(rec.final_failure)[:m]
     steps[idx] = np.asarray(rec.steps)[:m]
     trunc[idx] = np.asarray(rec.truncated)[:m]
-    log(f"  {level}: batch {s // num_envs + 1}/{-(-n // num_envs)} in {dt:.1f} s")
+    log(f"  {level}: batch {s // cap + 1}/{-(-n // cap)} in {dt:.1f} s")
   lay = eps.layout
   active = np.asarray(lay.active)
   out = {}
@@ -160,10 +173,10 @@ def run_group(level, names, *, seeds, num_envs, executor, world, log=print) -> d
                   objects_mean=float(a.sum(1).mean()), objects_min=int(a.sum(1).min()),
                   objects_max=int(a.sum(1).max()),
                   shapes=_hist(types), textures=_hist(tex))
-  n_batches = -(-n // num_envs)
+  n_batches = -(-n // cap)
   info = dict(level=level, tasks=names, episodes=n, sample_s=t_sample, first_batch_s=t_compile,
               steady_s=t_run, batches=n_batches, wall_s=time.time() - t0,
-              steady_episodes_per_s=(n - min(n, num_envs)) / t_run if t_run > 0 else None)
+              queue=queue, steady_episodes_per_s=(n - min(n, cap)) / t_run if t_run > 0 else None)
   return dict(cells=out, info=info)
 
 
@@ -214,7 +227,7 @@ def markdown(cells: dict, meta: dict) -> str:
   for g in meta["groups"]:
     lines.append(f"- {g['level']}: {g['episodes']} episodes in {g['wall_s']:.1f} s (sampling "
                  f"{g['sample_s']:.1f} s, first batch incl. compile {g['first_batch_s']:.1f} s, "
-                 f"{g['batches']} batches of {meta['num_envs']})")
+                 f"{g['batches']} calls of {meta['num_envs']} envs x queue {g.get('queue', 1)})")
   return "\n".join(lines) + "\n"
 
 
@@ -237,6 +250,9 @@ def main(argv=None) -> int:
   p.add_argument("--executor", default="auto", choices=("auto", "kinematic", "physics"),
                  help="auto: physics on warp / a GPU, else kinematic")
   p.add_argument("--backend", default="auto", choices=("auto", "jax", "warp"))
+  p.add_argument("--queue", type=int, default=None,
+                 help="episodes per env slot per call (vimajax.rollout_queue; default: 4 with "
+                      "physics, 1 = lockstep batches of --num-envs)")
   p.add_argument("--out", default=None, help="markdown table path")
   p.add_argument("--json", default=None)
   p.add_argument("--no-record", dest="record", action="store_false")
@@ -248,10 +264,11 @@ def main(argv=None) -> int:
   except ValueError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
-  if a.seeds < 1 or a.num_envs < 1:
-    print("error: --seeds and --num-envs must be >= 1", file=sys.stderr)
+  if a.seeds < 1 or a.num_envs < 1 or (a.queue is not None and a.queue < 1):
+    print("error: --seeds, --num-envs and --queue must be >= 1", file=sys.stderr)
     return 2
   executor = default_executor(a.backend) if a.executor == "auto" else a.executor
+  queue = a.queue if a.queue is not None else (4 if executor == "physics" else 1)
   world = None
   if executor == "physics":
     from vimajax.world import World, WorldConfig
@@ -261,7 +278,7 @@ def main(argv=None) -> int:
   for level, names in gs:
     print(f"{level}: {len(names)} tasks x {a.seeds} episodes", flush=True)
     r = run_group(level, names, seeds=a.seeds, num_envs=a.num_envs, executor=executor,
-                  world=world, log=lambda m: print(m, flush=True))
+                  world=world, log=lambda m: print(m, flush=True), queue=queue)
     cells.update(r["cells"])
     infos.append(r["info"])
     _write(a, cells, dict(executor=executor, backend=impl, device=results.device_name(),
@@ -272,7 +289,7 @@ def main(argv=None) -> int:
               versions=results.versions())
   print(_write(a, cells, meta))
   if a.record:
-    cfg = dict(seeds=a.seeds, executor=executor, tasks=len(cells))
+    cfg = dict(seeds=a.seeds, executor=executor, tasks=len(cells), queue=queue)
     for t, c in cells.items():
       results.append("oracles", f"success_rate/{t}", c["success"] / c["episodes"], "fraction",
                      backend=impl, num_envs=a.num_envs, config=cfg)

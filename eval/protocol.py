@@ -136,11 +136,13 @@ def _set(dst, idx, val):
 def run_level(level: str, policy_factory, *, episodes_per_task: int = 200, num_envs: int = 64,
               variant: str | None = None, executor="kinematic", observer=None, prompt_builder=None,
               tasks=None, seed: int = EVAL_SEED, log=print,
-              include_oracle_goals: bool = False) -> tuple[dict, dict]:
+              include_oracle_goals: bool = False, queue: int = 1) -> tuple[dict, dict]:
   """One level -> ({task: cell}, info). policy_factory(taskset) -> Policy; prompt_builder(episodes,
   taskset, keys) -> PromptObs [B] for policies that need a prompt. include_oracle_goals: goal
   updates also test the oracle-only goals (tasks 04/05), as in data generation; the oracle needs it
-  (spec 7.4: with them skipped, a moved conflict distractor's goal is never removed)."""
+  (spec 7.4: with them skipped, a moved conflict distractor's goal is never removed). queue > 1:
+  calls of num_envs x queue episodes through the num_envs slots of `vimajax.rollout_queue` (the
+  same episodes as lockstep batches, without waiting for each batch's slowest env)."""
   t0 = time.time()
   ts, notes = level_taskset(level, tasks, variant)
   policy = policy_factory(ts)
@@ -149,15 +151,27 @@ def run_level(level: str, policy_factory, *, episodes_per_task: int = 200, num_e
   jobs, eps, keys, ok, attempt = _sample_level(ts, sampler, ts.names, episodes_per_task, num_envs,
                                                seed)
   t_sample = time.time() - t0
-  run = ro.make_rollout(ts, policy, ex, observer=observer, include_oracle_goals=include_oracle_goals)
-  n = len(jobs)
+  if queue > 1:
+    from vimajax import rollout_queue as rq
+    qrun = rq.make_queued_rollout(ts, policy, ex, num_envs=num_envs, observer=observer,
+                                  include_oracle_goals=include_oracle_goals)
+    tid_all = np.asarray([ts.task_id(j[0]) for j in jobs], np.int32)
+  else:
+    run = ro.make_rollout(ts, policy, ex, observer=observer,
+                          include_oracle_goals=include_oracle_goals)
+  n, cap = len(jobs), num_envs * queue
   succ, steps, trunc = np.zeros(n, bool), np.zeros(n, np.int32), np.zeros(n, bool)
-  for s in range(0, n, num_envs):
-    idx = np.arange(s, min(s + num_envs, n))
-    pad = np.concatenate([idx, np.repeat(idx[-1:], num_envs - len(idx))])
+  for s in range(0, n, cap):
+    idx = np.arange(s, min(s + cap, n))
+    pad = np.concatenate([idx, np.repeat(idx[-1:], cap - len(idx))])
     batch = jax.tree.map(lambda x: jnp.asarray(x[pad]), eps)
     prompts = prompt_builder(batch, ts, keys[pad]) if policy.needs_prompt else None
-    rec = jax.device_get(run(batch, prompts, jnp.asarray(keys[pad])))
+    if queue > 1:
+      order = jnp.asarray(rq.padded_order(ts, tid_all[pad], len(idx)))
+      rec = jax.device_get(qrun(batch, prompts, jnp.asarray(keys[pad]), order,
+                                jnp.int32(len(idx))))
+    else:
+      rec = jax.device_get(run(batch, prompts, jnp.asarray(keys[pad])))
     m = len(idx)
     succ[idx] = np.asarray(rec.final_success)[:m] & ok[idx]
     steps[idx] = np.asarray(rec.steps)[:m]
@@ -172,7 +186,7 @@ def run_level(level: str, policy_factory, *, episodes_per_task: int = 200, num_e
     if notes:
       cells[name]["variant"] = notes[name]
   info = dict(wall_s=time.time() - t0, sample_s=t_sample, max_steps=ts.max_steps,
-              num_envs=num_envs, tasks=list(ts.names), include_oracle_goals=include_oracle_goals)
+              num_envs=num_envs, queue=queue, tasks=list(ts.names), include_oracle_goals=include_oracle_goals)
   log(f"{level}: {', '.join(f'{k} {tables.truncate1(tables.rate(c)):.1f}' for k, c in cells.items())}"
       f" | mean {tables.level_mean(tables.rate(c) for c in cells.values()):.1f} "
       f"({info['wall_s']:.1f} s)")
@@ -182,14 +196,18 @@ def run_level(level: str, policy_factory, *, episodes_per_task: int = 200, num_e
 def evaluate(levels, policy: str = "oracle", checkpoint: str | None = None, *,
              episodes_per_task: int = 200, num_envs: int = 64, out: str | None = None,
              variant: str | None = None, executor: str = "kinematic", paper_size: str | None = None,
-             tasks=None, seed: int = EVAL_SEED, log=print, backend: str = "auto") -> dict:
-  """The protocol over `levels` (names or a spec string); writes tables under `out` if given."""
+             tasks=None, seed: int = EVAL_SEED, log=print, backend: str = "auto",
+             queue: int | None = None) -> dict:
+  """The protocol over `levels` (names or a spec string); writes tables under `out` if given.
+  queue: episodes per env slot per call (`run_level`; None: 4 with the physics executor, else 1)."""
   levels = parse_levels(levels) if isinstance(levels, str) else [parse_levels(l)[0] for l in levels]
   variant = variants.check_variant(variant)
   if executor not in EXECUTORS:
     raise ProtocolError(f"unknown executor {executor!r}; valid: {', '.join(EXECUTORS)}")
-  if episodes_per_task < 1 or num_envs < 1:
-    raise ProtocolError("episodes_per_task and num_envs must be >= 1")
+  if episodes_per_task < 1 or num_envs < 1 or (queue is not None and queue < 1):
+    raise ProtocolError("episodes_per_task, num_envs and queue must be >= 1")
+  if queue is None:
+    queue = 4 if executor == "physics" else 1
   method, size = "vima", paper_size or "200M"
   observer = prompt_builder = None
   if checkpoint:
@@ -214,9 +232,9 @@ def evaluate(levels, policy: str = "oracle", checkpoint: str | None = None, *,
     results[level], infos[level] = run_level(
         level, factory, episodes_per_task=episodes_per_task, num_envs=num_envs, variant=variant,
         executor=ex, observer=observer, prompt_builder=prompt_builder, tasks=tasks, seed=seed,
-        log=log, include_oracle_goals=name == "oracle")
+        log=log, include_oracle_goals=name == "oracle", queue=queue)
   meta = dict(policy=name, checkpoint=checkpoint, variant=variant, executor=executor,
-              episodes_per_task=episodes_per_task, num_envs=num_envs, seed=seed,
+              episodes_per_task=episodes_per_task, num_envs=num_envs, queue=queue, seed=seed,
               wall_s=time.time() - t0, levels=infos, device=str(jax.devices()[0]),
               title=f"{name} ({executor} executor{', ' + variant if variant else ''})")
   summary = dict(meta=meta, levels=results, means={
@@ -311,12 +329,14 @@ def main(argv=None) -> int:
                  help="physics world: MJX-JAX or MJX-Warp (auto: warp on a GPU)")
   p.add_argument("--paper-size", default=None, help="paper model size shown beside ours")
   p.add_argument("--tasks", default=None, help="comma list: only these tasks of each level")
+  p.add_argument("--queue", type=int, default=None,
+                 help="episodes per env slot per call (default: 4 with physics, 1 = lockstep)")
   a = p.parse_args(argv)
   try:
     s = evaluate(a.levels, a.policy, a.checkpoint, episodes_per_task=a.episodes_per_task,
                  num_envs=a.num_envs, out=a.out, variant=a.variant, executor=a.executor,
                  paper_size=a.paper_size, tasks=a.tasks.split(",") if a.tasks else None,
-                 backend=a.backend,
+                 backend=a.backend, queue=a.queue,
                  log=lambda m: print(m, flush=True))
   except ValueError as e:
     print(f"error: {e}", file=sys.stderr)

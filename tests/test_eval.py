@@ -186,6 +186,9 @@ def test_oracle_protocol_needs_oracle_goals_on_rearrange():
   for name in tasks:
     assert runs[True][name]["success"] == 8, (name, runs[True][name])
   assert sum(runs[False][n]["success"] for n in tasks) < 16, runs[False]  # conflicts were sampled
+  queued, info = protocol.run_level("L1", factory, episodes_per_task=8, num_envs=4, tasks=tasks,
+                                    executor="kinematic", include_oracle_goals=True, queue=3)
+  assert queued == runs[True] and info["queue"] == 3  # the episode queue: the same episodes
   s = protocol.evaluate("L1", "oracle", episodes_per_task=1, num_envs=2, tasks=tasks[:1],
                         executor="kinematic")
   assert s["meta"]["levels"]["L1"]["include_oracle_goals"]

@@ -137,6 +137,11 @@ def test_random_agent_end_to_end(taskset, sampler):
     run = R.make_rollout(ts, agent, R.KinematicExecutor(), observer=obs)
     rec = jax.device_get(run(eps, prompts, keys))
     rec2 = jax.device_get(run(eps, prompts, keys))
+    # the episode queue (one slot, the two episodes one after the other) gives the same episodes:
+    # images, prompts and the agent's carry follow each request
+    from vimajax.rollout_queue import make_queued_rollout
+    qrun = make_queued_rollout(ts, agent, R.KinematicExecutor(), num_envs=1, observer=obs)
+    qrec = jax.device_get(qrun(eps, prompts, keys, jnp.asarray([1, 0], jnp.int32), 2))
   finally:
     obs.close()
   assert run._cache_size() == 1
@@ -146,3 +151,7 @@ def test_random_agent_end_to_end(taskset, sampler):
   for x in (a.pose0_position, a.pose1_position):
     assert np.isfinite(x).all() and (x[..., 0] >= 0.25).all() and (x[..., 0] <= 0.75).all()
   np.testing.assert_array_equal(a.pose0_position, rec2.action.pose0_position)  # argmax: deterministic
+  for f in ("acted", "success", "failure", "obj_pos", "steps", "final_success", "truncated"):
+    np.testing.assert_array_equal(getattr(qrec, f), getattr(rec, f), err_msg=f)
+  acted = np.asarray(rec.acted)
+  np.testing.assert_array_equal(qrec.action.pose1_position[acted], a.pose1_position[acted])

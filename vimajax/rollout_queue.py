@@ -62,6 +62,14 @@ def claim_order(taskset: R.TaskSet, task_ids) -> np.ndarray:
   return np.argsort(-lim, kind="stable").astype(np.int32)
 
 
+def padded_order(taskset: R.TaskSet, task_ids, count: int) -> np.ndarray:
+  """Host: `order` for a call whose first `count` of len(task_ids) rows are real requests: those by
+  `claim_order`, then the padding rows (never claimed when the call passes `count`)."""
+  n = len(task_ids)
+  real = claim_order(taskset, np.asarray(task_ids)[:count])
+  return np.concatenate([real, np.arange(count, n, dtype=np.int32)])
+
+
 def queued_rollout(taskset: R.TaskSet, policy, executor, episodes, prompts, keys, order, count,
                    *, num_envs: int, observer=None, include_oracle_goals: bool = False) -> R.Records:
   """R requests (leading axis R of episodes / prompts / keys) through `num_envs` slots.

@@ -226,8 +226,8 @@ class SimSource(schema.EpisodeSource):
     tids = np.asarray([ts.task_id(r.task) for r in padded], np.int32)
     eps = sampler(keys, jnp.asarray(tids))
     rkeys = jax.vmap(lambda k: jax.random.fold_in(k, 0x5EED))(keys)
-    from vimajax.rollout_queue import claim_order  # the real requests first, longest limit first
-    order = np.concatenate([claim_order(ts, tids[:n]), np.arange(n, self.capacity, dtype=np.int32)])
+    from vimajax.rollout_queue import padded_order  # the real requests, longest limit first
+    order = padded_order(ts, tids, n)
     rec = roll(eps, None, rkeys, jnp.asarray(order), jnp.int32(n))
     qpos = qpos_fn(eps.layout, rec.obj_pos, rec.obj_quat)  # [B, T + 1, nq]
     host = lambda t: jax.tree.map(np.asarray, jax.device_get(t))
