@@ -50,6 +50,8 @@ def main(argv=None) -> int:
   p.add_argument("--tiny", action="store_true", help="a tiny agent (CPU smoke)")
   p.add_argument("--executor", default="physics", choices=("kinematic", "physics"))
   p.add_argument("--backend", default="auto", choices=("auto", "jax", "warp"))
+  p.add_argument("--queue", type=int, default=None,
+                 help="episodes per env slot per call (eval.protocol; default 4 with physics)")
   p.add_argument("--out", default=None, help="tables per part under OUT/<part>")
   p.add_argument("--json", default=None)
   p.add_argument("--no-record", dest="record", action="store_false")
@@ -66,7 +68,7 @@ def main(argv=None) -> int:
   for part in parts:
     t0 = time.time()
     kw = dict(episodes_per_task=a.episodes_per_task, num_envs=a.num_envs, executor=a.executor,
-              tasks=tasks, backend=a.backend, out=os.path.join(out_root, part),
+              tasks=tasks, backend=a.backend, out=os.path.join(out_root, part), queue=a.queue,
               log=lambda m: print(m, flush=True))
     name = "oracle"
     if part == "oracle":
@@ -79,12 +81,13 @@ def main(argv=None) -> int:
     lv = {k: dict(wall_s=v["wall_s"], sample_s=v["sample_s"]) for k, v in s["meta"]["levels"].items()}
     report["parts"][part] = dict(policy=name, wall_s=wall, protocol_wall_s=s["meta"]["wall_s"],
                                  means=s["means"], levels=lv, files=s.get("files"),
-                                 episodes_per_task=a.episodes_per_task, num_envs=a.num_envs)
+                                 episodes_per_task=a.episodes_per_task, num_envs=a.num_envs,
+                                 queue=s["meta"]["queue"])
     print(f"[eval {part}] {name}: {wall:.1f} s wall (protocol {s['meta']['wall_s']:.1f} s); "
           f"means {s['means']}", flush=True)
     if a.record:
       cfg = dict(levels=a.levels, episodes_per_task=a.episodes_per_task, executor=a.executor,
-                 policy=name, tasks=a.tasks or "all")
+                 policy=name, tasks=a.tasks or "all", queue=s["meta"]["queue"])
       from vimajax.sim_source import resolve_impl
       backend = resolve_impl(a.backend) if a.executor == "physics" else "kinematic"
       results.append("eval", f"protocol_wall_s/{name}", s["meta"]["wall_s"], "s", backend=backend,

@@ -74,10 +74,15 @@ stage_oracles() {
 stage_eval() {
   python3 -m benchmarks.eval --part "${EVAL_PARTS:-oracle,agent}" --size 20M \
     --episodes-per-task "${EVAL_EPISODES:-200}" --num-envs "${EVAL_ENVS:-1024}" --out "$ART/eval" \
-    --json "$ART/eval.json"
+    ${EVAL_QUEUE:+--queue "$EVAL_QUEUE"} --json "$ART/eval.json"
+}
+# Lockstep batches against the episode queue, oracle rollout only (no rendering or writing).
+stage_rollq() {
+  python3 -m benchmarks.rollout_queue --num-envs "${RQ_ENVS:-4096}" --queue "${RQ_QUEUE:-4}" \
+    ${RQ_TASKS:+--tasks "$RQ_TASKS"}
 }
 
-declare -A LIMIT=([env]=60 [world]=240 [worldjax]=150 [prim]=200 [primprobe]=320 [model]=150 [train]=180 [gen]=280 [oracles]=300 [eval]=300)
+declare -A LIMIT=([env]=60 [world]=240 [worldjax]=150 [prim]=200 [primprobe]=320 [model]=150 [train]=180 [gen]=280 [oracles]=300 [eval]=300 [rollq]=300)
 
 pack() {
   cp benchmarks/results.csv "$OUT/results.csv" 2>/dev/null
@@ -86,7 +91,7 @@ pack() {
 
 for s in "$@"; do
   if ! declare -F "stage_$s" >/dev/null; then
-    echo "unknown stage $s; valid: env world worldjax prim primprobe model train gen oracles eval" | tee -a "$OUT/log.txt"; continue
+    echo "unknown stage $s; valid: env world worldjax prim primprobe model train gen oracles eval rollq" | tee -a "$OUT/log.txt"; continue
   fi
   lim_var="LIMIT_$s"; lim=${!lim_var:-${LIMIT[$s]:-300}}
   echo "=== $s (limit ${lim}s) $(date -u +%T)" | tee -a "$OUT/log.txt"

@@ -186,7 +186,8 @@ def run_level(level: str, policy_factory, *, episodes_per_task: int = 200, num_e
     if notes:
       cells[name]["variant"] = notes[name]
   info = dict(wall_s=time.time() - t0, sample_s=t_sample, max_steps=ts.max_steps,
-              num_envs=num_envs, queue=queue, tasks=list(ts.names), include_oracle_goals=include_oracle_goals)
+              num_envs=num_envs, queue=queue, tasks=list(ts.names),
+              include_oracle_goals=include_oracle_goals)
   log(f"{level}: {', '.join(f'{k} {tables.truncate1(tables.rate(c)):.1f}' for k, c in cells.items())}"
       f" | mean {tables.level_mean(tables.rate(c) for c in cells.values()):.1f} "
       f"({info['wall_s']:.1f} s)")
