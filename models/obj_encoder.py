@@ -105,12 +105,15 @@ class CLIPBlock(nn.Module):
   dtype: jnp.dtype = jnp.float32
 
   @nn.compact
-  def __call__(self, x):
+  def __call__(self, x, first_only: bool = False):
+    """x [N, L, W] -> [N, L, W]; first_only: only token 0's output [N, 1, W] (its query attends to
+    all L keys; the other tokens' queries and MLP, which nothing reads, are not computed)."""
     h = nn.LayerNorm(1e-5, dtype=self.dtype, name="ln_1")(x)
+    q = h[:, :1] if first_only else h
     h = nn.MultiHeadDotProductAttention(
         self.heads, dtype=self.dtype, name="attn", kernel_init=nn.initializers.xavier_uniform(),
-        deterministic=True)(h, h)
-    x = x + h
+        deterministic=True)(q, h)
+    x = (x[:, :1] if first_only else x) + h
     h = nn.LayerNorm(1e-5, dtype=self.dtype, name="ln_2")(x)
     h = nn.Dense(4 * self.width, dtype=self.dtype, kernel_init=torch_linear, name="c_fc")(h)
     h = h * jax.nn.sigmoid(1.702 * h)
@@ -131,6 +134,7 @@ class ViT(nn.Module):
   out_dim: int = 768
   pool: str = "cls"
   dtype: jnp.dtype = jnp.float32
+  cls_only_last: bool = True  # pool="cls": the last block computes the class token alone (same output)
 
   @nn.compact
   def __call__(self, images):
@@ -146,8 +150,9 @@ class ViT(nn.Module):
       x = jnp.concatenate([jnp.broadcast_to(cls.astype(x.dtype), (n, 1, self.width)), x], 1)
     pos = self.param("pos_embed", nn.initializers.normal(scale), (x.shape[1], self.width))
     x = nn.LayerNorm(1e-5, dtype=self.dtype, name="ln_pre")(x + pos.astype(x.dtype))
-    for i in range(self.layers):
-      x = CLIPBlock(self.width, self.heads, self.dtype, name=f"blocks_{i}")(x)
+    for i in range(self.layers):  # with cls pooling the last block computes the class token only
+      last_cls = self.cls_only_last and self.pool == "cls" and i == self.layers - 1
+      x = CLIPBlock(self.width, self.heads, self.dtype, name=f"blocks_{i}")(x, last_cls)
     if self.pool == "cls":
       x = x[:, 0]
     x = nn.LayerNorm(1e-5, dtype=self.dtype, name="ln_post")(x)

@@ -424,3 +424,21 @@ def test_recompute_rollout_matches_forward():
     prev = batch.actions[:, t]
     for a, b in zip(full, logits):
       np.testing.assert_allclose(np.asarray(a[:, t]), np.asarray(b), atol=1e-5)
+
+
+def test_vit_last_block_class_token_only_is_exact():
+  """pool="cls": the last block computes only the class token (its query over all keys, its MLP);
+  same parameters and the same output as running the block on every token and taking token 0."""
+  from models.obj_encoder import ViT
+  x = jax.random.normal(jax.random.key(0), (6, 32, 32, 3))
+  fast, full = ViT(64, 3, 4, out_dim=48), ViT(64, 3, 4, out_dim=48, cls_only_last=False)
+  params = fast.init(jax.random.key(1), x)
+  assert jax.tree.structure(params) == jax.tree.structure(full.init(jax.random.key(1), x))
+  y, ref = fast.apply(params, x), full.apply(params, x)
+  assert y.shape == (6, 48)
+  np.testing.assert_allclose(np.asarray(y), np.asarray(ref), atol=2e-6, rtol=0)
+  # the saved work: the last block's MLP and attention output run on 1 of 5 tokens
+  flops = lambda m: jax.jit(lambda p: m.apply(p, x)).lower(params).compile().cost_analysis()
+  cost = [flops(m) for m in (fast, full)]
+  cost = [c[0] if isinstance(c, list) else c for c in cost]
+  assert cost[0]["flops"] < 0.9 * cost[1]["flops"]
