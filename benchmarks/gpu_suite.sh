@@ -63,24 +63,33 @@ stage_train() {
 }
 
 stage_gen() {
-  python3 -m benchmarks.gen --num-envs "${GEN_ENVS:-512,4096,16384}" --queue "${GEN_QUEUE:-auto}" \
+  python3 -m benchmarks.gen --num-envs "${GEN_ENVS:-512,4096,16384}" $(qopt "${GEN_QUEUE:-}") \
     --max-seconds "${GEN_SECONDS:-240}" \
     --json "$ART/gen.json"
 }
 stage_oracles() {
   python3 -m benchmarks.oracles --seeds "${ORACLE_SEEDS:-1000}" --num-envs "${ORACLE_ENVS:-4096}" \
-    --out "$ART/oracles.md" --json "$ART/oracles.json" ${ORACLE_TASKS:+--tasks "$ORACLE_TASKS"}
+    --out "$ART/oracles.md" --json "$ART/oracles.json" ${ORACLE_TASKS:+--tasks "$ORACLE_TASKS"} \
+    $(qopt "${ORACLE_QUEUE:-}")
 }
 stage_eval() {
   python3 -m benchmarks.eval --part "${EVAL_PARTS:-oracle,agent}" --size 20M \
     --episodes-per-task "${EVAL_EPISODES:-200}" --num-envs "${EVAL_ENVS:-1024}" --out "$ART/eval" \
-    ${EVAL_QUEUE:+--queue "$EVAL_QUEUE"} --json "$ART/eval.json"
+    $(qopt "${EVAL_QUEUE:-}") --json "$ART/eval.json"
 }
-# Lockstep batches against the episode queue, oracle rollout only (no rendering or writing).
+# Lockstep batches against the episode queue, oracle rollout only (no rendering or writing). It
+# writes the faster queue to /tmp/rq_choice ("1" first, so a run cut by its limit picks lockstep);
+# gen, oracles and eval then use it unless GEN_QUEUE / ORACLE_QUEUE / EVAL_QUEUE are set.
 stage_rollq() {
+  echo 1 > /tmp/rq_choice
   python3 -m benchmarks.rollout_queue --num-envs "${RQ_ENVS:-4096}" --queue "${RQ_QUEUE:-4}" \
-    ${RQ_TASKS:+--tasks "$RQ_TASKS"}
+    ${RQ_TASKS:+--tasks "$RQ_TASKS"} --choice-file /tmp/rq_choice
 }
+# --queue for a stage: its variable if set, else rollq's pick if it ran, else nothing (the default).
+qopt() {
+  if [ -n "$1" ]; then echo "--queue $1"; elif [ -f /tmp/rq_choice ]; then echo "--queue $(cat /tmp/rq_choice)"; fi
+}
+export -f qopt
 
 declare -A LIMIT=([env]=60 [world]=240 [worldjax]=150 [prim]=200 [primprobe]=320 [model]=150 [train]=180 [gen]=280 [oracles]=300 [eval]=300 [rollq]=300)
 

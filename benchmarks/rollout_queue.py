@@ -107,6 +107,9 @@ def main(argv=None) -> int:
   p.add_argument("--impl", default="warp", choices=("warp", "jax"))
   p.add_argument("--seed", type=int, default=20_000_000, help="first attempt index per task")
   p.add_argument("--no-record", dest="record", action="store_false")
+  p.add_argument("--choice-file", default=None,
+                 help="write the faster queue (this --queue if the queue was faster and equal, "
+                      "else 1) to this file; gpu_suite's later stages read it")
   a = p.parse_args(argv)
   try:
     tasks = gen.resolve_tasks(a.tasks, a.partition)
@@ -125,6 +128,9 @@ def main(argv=None) -> int:
         f"queue {row['queue_s']:.2f} s ({row['queue_eps']:.1f} ep/s), speedup "
         f"{row['speedup']:.2f}x, equal={row['equal']}; compile {row['lockstep_compile_s']:.0f} / "
         f"{row['queue_compile_s']:.0f} s", flush=True)
+  if a.choice_file:
+    with open(a.choice_file, "w") as f:
+      f.write(f"{a.queue if row['equal'] and row['speedup'] > 1 else 1}\n")
   return 0 if row["equal"] else 1
 
 
