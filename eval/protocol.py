@@ -200,15 +200,17 @@ def evaluate(levels, policy: str = "oracle", checkpoint: str | None = None, *,
              tasks=None, seed: int = EVAL_SEED, log=print, backend: str = "auto",
              queue: int | None = None) -> dict:
   """The protocol over `levels` (names or a spec string); writes tables under `out` if given.
-  queue: episodes per env slot per call (`run_level`; None: 4 with the physics executor, else 1)."""
+  queue: episodes per env slot per call (`run_level`; None: 4 for the oracle and random policies
+  with the physics executor, else 1: in the queue, `policy.init_carry` runs for every slot at every
+  step, which for an agent is a prompt encoding)."""
   levels = parse_levels(levels) if isinstance(levels, str) else [parse_levels(l)[0] for l in levels]
   variant = variants.check_variant(variant)
   if executor not in EXECUTORS:
     raise ProtocolError(f"unknown executor {executor!r}; valid: {', '.join(EXECUTORS)}")
   if episodes_per_task < 1 or num_envs < 1 or (queue is not None and queue < 1):
     raise ProtocolError("episodes_per_task, num_envs and queue must be >= 1")
-  if queue is None:
-    queue = 4 if executor == "physics" else 1
+  if queue is None:  # an agent's slot refill re-runs its prompt encoder (model.start) every step
+    queue = 4 if executor == "physics" and not checkpoint else 1
   method, size = "vima", paper_size or "200M"
   observer = prompt_builder = None
   if checkpoint:

@@ -14,6 +14,11 @@ every request is written. Requests are claimed in `order` (longest step limit fi
 which shortens the tail); the first `count` entries of `order` are run, the rest of the R rows are
 padding and stay empty.
 
+Cost: besides one `executor.execute` per tick, every tick runs `_start` (world reset, task state,
+`policy.init_carry`) for all B slots and keeps it where a slot takes a request. A reset is one
+forward pass (~1/150 of a primitive's physics); the oracle's carry is free, but a learned agent's
+`init_carry` encodes the prompt, so eval queues agents only when asked (`--queue`).
+
 Each episode's result depends only on its own request: the same step keys (split of its key into
 `max_steps`), the same reset, the same per-env physics as in `batched_rollout`, so the Records
 equal the lockstep ones on every executed step (tests/test_rollout_queue.py). The fields past an
