@@ -51,7 +51,11 @@ def main(argv=None) -> int:
   p.add_argument("--executor", default="physics", choices=("kinematic", "physics"))
   p.add_argument("--backend", default="auto", choices=("auto", "jax", "warp"))
   p.add_argument("--queue", type=int, default=None,
-                 help="episodes per env slot per call (eval.protocol; default 4 with physics)")
+                 help="oracle part: episodes per env slot per call (eval.protocol; default 4 "
+                      "with physics)")
+  p.add_argument("--agent-queue", type=int, default=None,
+                 help="agent part: the same (default 1: the agent's prompt encoder would rerun "
+                      "at every refill)")
   p.add_argument("--out", default=None, help="tables per part under OUT/<part>")
   p.add_argument("--json", default=None)
   p.add_argument("--no-record", dest="record", action="store_false")
@@ -68,7 +72,8 @@ def main(argv=None) -> int:
   for part in parts:
     t0 = time.time()
     kw = dict(episodes_per_task=a.episodes_per_task, num_envs=a.num_envs, executor=a.executor,
-              tasks=tasks, backend=a.backend, out=os.path.join(out_root, part), queue=a.queue,
+              tasks=tasks, backend=a.backend, out=os.path.join(out_root, part),
+              queue=a.queue if part == "oracle" else a.agent_queue,
               log=lambda m: print(m, flush=True))
     name = "oracle"
     if part == "oracle":
