@@ -32,10 +32,12 @@ stage_world() {
 stage_worldjax() { python3 -m benchmarks.world --backend jax --num-envs "${WORLDJAX_ENVS:-1024,4096}" --render none; }
 # After primprobe, PRIM_MODE and PRIM_GRAPH default to its pick (/tmp/prim_choice).
 stage_prim() {
-  read -r pick_graph pick_mode < <(cat /tmp/prim_choice 2>/dev/null || echo "auto stream")
+  read -r pick_graph pick_mode pick_lanes < <(cat /tmp/prim_choice 2>/dev/null || echo "auto stream auto")
+  local lanes=${PRIM_LANES:-${pick_lanes:-auto}}
   python3 -m benchmarks.primitives --backend warp --num-envs "${PRIM_ENVS:-4096}" \
     --trials "${PRIM_TRIALS:-1000}" --max-seconds "${PRIM_SECONDS:-150}" \
-    --mode "${PRIM_MODE:-$pick_mode}" --graph-mode "${PRIM_GRAPH:-$pick_graph}"
+    --mode "${PRIM_MODE:-$pick_mode}" --graph-mode "${PRIM_GRAPH:-$pick_graph}" \
+    $([ "$lanes" != auto ] && echo --lanes "$lanes")
 }
 # The stream runner on the H100 (2026-12-14) did not finish 21,000 trials in 100 s, against ~1 s
 # per 200-step lockstep batch: time a short stream under each CUDA-graph capture mode (suspect:
@@ -49,6 +51,11 @@ stage_primprobe() {
     timeout -k 5 "${PROBE_LIMIT:-75}" python3 -m benchmarks.primitives --backend warp \
       --num-envs "${PRIM_ENVS:-4096}" --trials "${PROBE_TRIALS:-200}" --max-seconds 60 --graph-mode "$g"
   done
+  # one stream whose refills reset all slots as one world-sized batch (suspect 2: a reset batch
+  # smaller than the world's nworld inside the loop); its pick reads as "lanes" (pick_graph_mode)
+  timeout -k 5 "${PROBE_LIMIT:-75}" python3 -m benchmarks.primitives --backend warp \
+    --num-envs "${PRIM_ENVS:-4096}" --trials "${PROBE_TRIALS:-200}" --max-seconds 60 \
+    --lanes "${PRIM_ENVS:-4096}"
   timeout -k 5 "${PROBE_LIMIT:-75}" python3 -m benchmarks.primitives --backend warp \
     --num-envs "${PRIM_ENVS:-4096}" --trials 4096 --types block --mode lockstep --max-seconds 60
   python3 -m benchmarks.pick_graph_mode --since "$since" | tee /tmp/prim_choice

@@ -19,6 +19,7 @@ run stopped by --max-seconds keeps what it measured.
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 
 import jax
@@ -107,7 +108,7 @@ def _outcome(name, pos, quat, info, xy1, yaw1, batch_of):
 
 def run(backend: str, num_envs: int, num_trials: int, types: list[str], seed: int = 0,
         max_seconds: float = float("inf"), mode: str = "stream", refill_every: int = 8,
-        graph_mode: str = "auto") -> dict:
+        graph_mode: str = "auto", lanes: int | None = None) -> dict:
   """Runs the trials; appends rows; returns {type: success fraction} for the types run.
 
   The trials of type t are batches b = 0, num_envs, ... of `trials(fold_in(fold_in(key(seed), t),
@@ -118,8 +119,10 @@ def run(backend: str, num_envs: int, num_trials: int, types: list[str], seed: in
   primitive ends): one compiled call, run twice (the first timed apart as the warm-up); the
   throughput is for the mixed stream (rows "(all types)"); when a second call would end past
   --max-seconds, the warm-up call's outputs and time are the measurement (config timed_call
-  "first"). `refill_every`: stream refill period. `graph_mode`: WorldConfig.graph_mode (who
-  captures the Warp kernels' CUDA graphs)."""
+  "first"). `refill_every` / `lanes`: stream refill period and width (lanes None:
+  `primitive_stream.default_lanes`; num_envs resets every slot at each refill, as one batch the
+  size of the world). `graph_mode`: WorldConfig.graph_mode (who captures the Warp kernels' CUDA
+  graphs)."""
   if backend not in BACKENDS:
     raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
   if mode not in ("lockstep", "stream"):
@@ -136,7 +139,7 @@ def run(backend: str, num_envs: int, num_trials: int, types: list[str], seed: in
       "primitives", metric, value, unit, backend=backend, num_envs=num_envs, config=c)
   batch = lambda t, b: trials(jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), t),
                                                  b), t, num_envs, world.ix.num_slots)
-  runner = _lockstep if mode == "lockstep" else _stream
+  runner = _lockstep if mode == "lockstep" else functools.partial(_stream, lanes=lanes)
   rates = runner(world, cfg, row, batch, names, types, num_envs, num_trials, t_begin, max_seconds,
                  refill_every)
   print(f"[primitives] wall {time.perf_counter() - t_begin:.1f} s")
@@ -188,7 +191,7 @@ def _lockstep(world, cfg, row, batch, names, types, num_envs, num_trials, t_begi
 
 
 def _stream(world, cfg, row, batch, names, types, num_envs, num_trials, t_begin, max_seconds,
-            refill_every):
+            refill_every, lanes=None):
   from vimajax import primitive_stream as PS
   cat = lambda parts: jax.tree.map(lambda *x: jnp.concatenate(x), *parts)
   per_type = [cat([batch(names[n], b) for b in range(0, num_trials, num_envs)]) for n in types]
@@ -200,9 +203,10 @@ def _stream(world, cfg, row, batch, names, types, num_envs, num_trials, t_begin,
                      f"{num_envs}): raise --trials or add --types")
   order = np.random.default_rng(cfg["seed"]).permutation(total)  # mix the types in the stream
   lay, act = jax.tree.map(lambda x: x[order], (lay, act))
-  cfg = dict(cfg, refill_every=refill_every, lanes=PS.default_lanes(num_envs, refill_every),
-             objects=len(types))
-  prim = jax.jit(lambda la, a: PS.stream_run(world, la, a, "pick_place", refill_every=refill_every))
+  lanes = PS.default_lanes(num_envs, refill_every) if lanes is None else lanes
+  cfg = dict(cfg, refill_every=refill_every, lanes=lanes, objects=len(types))
+  prim = jax.jit(lambda la, a: PS.stream_run(world, la, a, "pick_place", refill_every=refill_every,
+                                             lanes=lanes))
   t0 = time.perf_counter()
   compiled = prim.lower(lay, act).compile()
   row("compile pick_place stream", time.perf_counter() - t0, "s", cfg)
@@ -243,12 +247,15 @@ def main():
                  help="lockstep: batches of --num-envs (batch_run); stream: all types' trials, mixed, "
                  "through --num-envs slots (primitive_stream.stream_run)")
   p.add_argument("--refill-every", type=int, default=8, help="stream: refill period (steps)")
+  p.add_argument("--lanes", type=int, default=None,
+                 help="stream: slots reset per refill (default: primitive_stream.default_lanes; "
+                      "= --num-envs resets them all as one world-sized batch)")
   p.add_argument("--graph-mode", default="auto", help="MJX-Warp CUDA graph capture: " +
                  "|".join(GRAPH_MODES))
   a = p.parse_args()
   types = [t.strip() for t in a.types.split(",") if t.strip()] or default_types()
   run(a.backend, a.num_envs, a.trials, types, a.seed, a.max_seconds, a.mode, a.refill_every,
-      a.graph_mode)
+      a.graph_mode, a.lanes)
 
 
 if __name__ == "__main__":

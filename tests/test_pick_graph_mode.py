@@ -3,9 +3,9 @@ from benchmarks import pick_graph_mode as PG
 from benchmarks import results
 
 
-def _row(path, value, mode="stream", graph="jax", metric=PG.METRIC):
+def _row(path, value, mode="stream", graph="jax", metric=PG.METRIC, lanes=4):
   results.append("primitives", metric, value, "primitives/s", backend="warp", num_envs=8,
-                 config={"mode": mode, "graph_mode": graph}, path=str(path))
+                 config={"mode": mode, "graph_mode": graph, "lanes": lanes}, path=str(path))
 
 
 def test_fastest_stream_probe_after_since_wins(tmp_path, capsys):
@@ -13,14 +13,14 @@ def test_fastest_stream_probe_after_since_wins(tmp_path, capsys):
   _row(csv, 9000.0, graph="warp")  # an earlier lease: ignored with --since
   since = len(csv.read_text().splitlines())
   _row(csv, 10.0, graph="none")
-  _row(csv, 50.0, graph="jax")
+  _row(csv, 50.0, graph="jax", lanes=8)
   _row(csv, 99.0, graph="warp", mode="lockstep")  # not a stream probe
   _row(csv, 70.0, graph="warp", metric="pick_place success (all types)")
   capsys.readouterr()
   assert PG.main(["--csv", str(csv), "--since", str(since)]) == 0
-  assert capsys.readouterr().out.split() == ["jax", "stream"]
+  assert capsys.readouterr().out.split() == ["jax", "stream", "8"]
   PG.main(["--csv", str(csv)])
-  assert capsys.readouterr().out.split() == ["warp", "stream"]
+  assert capsys.readouterr().out.split() == ["warp", "stream", "4"]
 
 
 def test_no_finished_stream_probe_means_lockstep(tmp_path, capsys):
@@ -29,5 +29,5 @@ def test_no_finished_stream_probe_means_lockstep(tmp_path, capsys):
   since = len(csv.read_text().splitlines())
   capsys.readouterr()
   PG.main(["--csv", str(csv), "--since", str(since)])
-  assert capsys.readouterr().out.split() == ["auto", "lockstep"]
-  assert PG.choose([]) == ("auto", "lockstep")
+  assert capsys.readouterr().out.split() == ["auto", "lockstep", "auto"]
+  assert PG.choose([]) == ("auto", "lockstep", "auto")
