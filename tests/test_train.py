@@ -4,7 +4,8 @@ statistics, overfitting 8 episodes, and bitwise resume.
 Model used for the training tests: the real 2M controller (E=256, 1 block, 8+8 heads) and real
 action heads, with CPU stand-ins for the big encoders: a random 2-layer 32-wide BERT instead of
 MiniLM (`lm.tiny`, same tokenizer) and a 1-layer 32-wide crop ViT / bbox MLP instead of 768x4.
-The training runs here share one recipe (`RECIPE`), so they compile one train step between them.
+Every training run here and in tests/test_train_budget.py uses one recipe (`RECIPE`, in
+tests/train_fixtures.py), so they compile one train step between them.
 """
 from __future__ import annotations
 
@@ -20,8 +21,15 @@ from train import input_pipeline as ip
 from train import optim
 from train.configs import base, small
 import tiny_train  # tests/tiny_train.py
+from train_fixtures import RECIPE, cache_small_compiles
 
 TASKS = "visual_manipulation,rotate,novel_noun,scene_understanding"  # <= 3 steps: one t bucket
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _small_compiles_cached():
+  with cache_small_compiles():  # the parameter-init programs of each run (train_fixtures)
+    yield
 
 
 @pytest.fixture(scope="module")
@@ -33,16 +41,7 @@ def dataset(tmp_path_factory):
   return str(root)
 
 
-# The overfit recipe (issue #7: the 2M model reaches >= 95% action-bin accuracy on 8 episodes within
-# a bounded number of steps): all 8 episodes in every batch (tiny_train: batch 8), dropout off,
-# AdamW(b2=0.98, no weight decay, global-norm clip 1) at 2e-3 after a 20-step warm-up, cosine to 0
-# over 80 more. Measured on this CPU (eval every 10 steps): 0.52 at step 20, 0.81 at 30, 0.91-0.93
-# at 40-60, 1.00 from step 70 to 100. For comparison, dropout 0.1 + augmentation gave 0.94 at step
-# 100; constant 3e-3 with b2 0.95 stalled near 0.55; the old batch-4 lr-1e-3 recipe took 1500 steps.
-# The resume test uses the same recipe but with dropout on, so it also checks that the dropout keys
-# replay after a resume (a second train-step compile, ~40 s here).
-RECIPE = {"model.dropout": 0.0, "lr": 2e-3, "b2": 0.98, "weight_decay": 0.0, "grad_clip": 1.0,
-          "warmup_steps": 20, "cosine_steps": 80, "end_lr_factor": 0.0}
+# RECIPE (train_fixtures): the overfit recipe, dropout 0.05 included.
 OVERFIT_STEPS = 100
 
 
@@ -279,9 +278,9 @@ def test_resume_matches_uninterrupted(dataset, tmp_path):
   import jax
   from train import train_lib
   quiet = lambda *_: None
-  # Dropout on (the recipe turns it off): a resumed run must also replay the dropout keys.
-  c = tiny_config(dataset, num_train_steps=4, checkpoint_every=2, eval_every=100,
-                  **{"model.dropout": 0.1})
+  # RECIPE has dropout on (0.05): a resumed run must also replay the dropout keys.
+  c = tiny_config(dataset, num_train_steps=4, checkpoint_every=2, eval_every=100)
+  assert c.model.dropout > 0
   full = train_lib.train_and_evaluate(c, tmp_path / "full", log=quiet)
   part = train_lib.train_and_evaluate(base.override(c, {"halt_after_steps": 2}), tmp_path / "cut",
                                       log=quiet)

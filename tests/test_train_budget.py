@@ -13,9 +13,16 @@ import pytest
 jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 import tiny_train  # noqa: E402  (tests/tiny_train.py)
+from train_fixtures import RECIPE, cache_small_compiles  # noqa: E402
 
 pytestmark = pytest.mark.timeout(900)
 TASKS = "visual_manipulation,rotate"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _small_compiles_cached():
+  with cache_small_compiles():  # the parameter-init programs (train_fixtures)
+    yield
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +42,8 @@ def interrupted(tmp_path_factory):
 
 
 def tiny_config(dataset, **kw):
-  defaults = dict(val_fraction=0.25, warmup_steps=2, cosine_steps=100, log_every=1)
+  # test_train's recipe: after tests/test_train.py the train step is a cache hit
+  defaults = dict(val_fraction=0.25, log_every=1, **RECIPE)
   return tiny_train.tiny_config(dataset, **{**defaults, **kw})
 
 
