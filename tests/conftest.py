@@ -9,5 +9,5 @@ import jax  # noqa: E402
 
 _CACHE = os.path.join(os.path.dirname(os.path.dirname(__file__)), ".jax_cache")
 jax.config.update("jax_compilation_cache_dir", _CACHE)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # small programs recur across files (param init)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

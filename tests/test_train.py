@@ -21,15 +21,10 @@ from train import input_pipeline as ip
 from train import optim
 from train.configs import base, small
 import tiny_train  # tests/tiny_train.py
-from train_fixtures import RECIPE, cache_small_compiles
+from train_fixtures import RECIPE
 
 TASKS = "visual_manipulation,rotate,novel_noun,scene_understanding"  # <= 3 steps: one t bucket
 
-
-@pytest.fixture(scope="module", autouse=True)
-def _small_compiles_cached():
-  with cache_small_compiles():  # the parameter-init programs of each run (train_fixtures)
-    yield
 
 
 @pytest.fixture(scope="module")

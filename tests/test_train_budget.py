@@ -13,16 +13,11 @@ import pytest
 jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 import tiny_train  # noqa: E402  (tests/tiny_train.py)
-from train_fixtures import RECIPE, cache_small_compiles  # noqa: E402
+from train_fixtures import RECIPE  # noqa: E402
 
 pytestmark = pytest.mark.timeout(900)
 TASKS = "visual_manipulation,rotate"
 
-
-@pytest.fixture(scope="module", autouse=True)
-def _small_compiles_cached():
-  with cache_small_compiles():  # the parameter-init programs (train_fixtures)
-    yield
 
 
 @pytest.fixture(scope="module")

@@ -1,5 +1,5 @@
 """Shared by tests/test_train.py and tests/test_train_budget.py: the one training recipe of their
-tiny runs and a compilation-cache policy, so the runs of both files compile as little as possible.
+tiny runs, so the runs of both files compile as little as possible.
 
 Every `train_and_evaluate` call builds a new model, optimiser and jit, so in one process nothing
 compiled is reused in memory; what is reused goes through the persistent compilation cache
@@ -8,14 +8,10 @@ compiled is reused in memory; what is reused goes through the persistent compila
   settings match: every run here (overfit, the three resume runs, the wall-budget run) uses
   `RECIPE`, so the two files compile ONE train step (and one eval step) between them;
 * the parameter init (`train.param_init.fast_init`, one small jit per initializer group) compiles
-  ~60-85 programs of 0.1-0.9 s, 10-50 s per run; conftest persists only compiles >= 1 s, so every
-  run paid them again. `cache_small_compiles` persists them too (then ~3 s per later run).
+  ~60-85 programs of 0.1-0.9 s, 10-50 s per run; conftest now persists compiles of any length
+  (it kept only those >= 1 s, so every run paid them again), then ~3 s per later run.
 """
 from __future__ import annotations
-
-import contextlib
-
-import jax
 
 # The overfit recipe (issue #7: the 2M model reaches >= 95% action-bin accuracy on 8 episodes within
 # a bounded number of steps): all 8 episodes in every batch (tiny_train: batch 8), AdamW(b2=0.98, no
@@ -28,17 +24,3 @@ import jax
 # 0.95 stalled near 0.55; the old batch-4 lr-1e-3 recipe took 1500 steps.
 RECIPE = {"model.dropout": 0.05, "lr": 2e-3, "b2": 0.98, "weight_decay": 0.0, "grad_clip": 1.0,
           "warmup_steps": 20, "cosine_steps": 80, "end_lr_factor": 0.0}
-
-_MIN_COMPILE = "jax_persistent_cache_min_compile_time_secs"
-
-
-@contextlib.contextmanager
-def cache_small_compiles():
-  """Within: the persistent compilation cache also keeps compiles shorter than conftest's 1 s
-  (the parameter-init programs); the previous threshold is restored on exit."""
-  old = getattr(jax.config, _MIN_COMPILE)
-  jax.config.update(_MIN_COMPILE, 0.0)
-  try:
-    yield
-  finally:
-    jax.config.update(_MIN_COMPILE, old)
