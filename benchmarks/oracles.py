@@ -120,13 +120,9 @@ def run_group(level, names, *, seeds, num_envs, executor, world, log=print, queu
   t_sample = time.time() - t0
   all_keys = request_keys([(t, int(a), ORACLE_SEED) for t, a in zip(tasks, attempts)], level)
   ex = R.KinematicExecutor() if executor == "kinematic" else R.PhysicsExecutor(world)
-  if queue > 1:
-    from vimajax import rollout_queue as Q
-    qroll = Q.make_queued_rollout(ts, oracle_policy(ts), ex, num_envs=num_envs,
-                                  include_oracle_goals=True)
-    tid_all = np.asarray([ts.task_id(t) for t in tasks], np.int32)
-  else:
-    roll = R.make_rollout(ts, oracle_policy(ts), ex, include_oracle_goals=True)
+  from vimajax.rollout_queue import make_runner
+  roll = make_runner(ts, oracle_policy(ts), ex, num_envs=num_envs, queue=queue,
+                     include_oracle_goals=True)
   n, cap = len(tasks), num_envs * queue
   succ, fail = np.zeros(n, bool), np.zeros(n, bool)
   steps, trunc = np.zeros(n, np.int32), np.zeros(n, bool)
@@ -138,11 +134,7 @@ def run_group(level, names, *, seeds, num_envs, executor, world, log=print, queu
     keys = jax.vmap(lambda k: jax.random.fold_in(k, 0x5EED))(
         jnp.asarray(all_keys[pad]))
     t = time.time()
-    if queue > 1:
-      order = jnp.asarray(Q.padded_order(ts, tid_all[pad], len(idx)))
-      rec = jax.device_get(qroll(batch, None, keys, order, jnp.int32(len(idx))))
-    else:
-      rec = jax.device_get(roll(batch, None, keys))
+    rec = jax.device_get(roll(batch, None, keys, len(idx)))
     dt = time.time() - t
     if t_compile is None:
       t_compile = dt

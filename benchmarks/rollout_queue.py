@@ -55,7 +55,6 @@ def run(num_envs: int, queue: int, tasks, level: str, impl: str, seed: int, reco
   eps = R.make_sampler(ts)(keys, jnp.asarray(tids))
   lock = R.make_rollout(ts, pol, ex, include_oracle_goals=True)
   queued = Q.make_queued_rollout(ts, pol, ex, num_envs=num_envs, include_oracle_goals=True)
-  order = jnp.asarray(Q.claim_order(ts, tids))
   chunk = lambda t, i: jax.tree.map(lambda x: x[i * num_envs:(i + 1) * num_envs], t)
 
   def lockstep():
@@ -63,7 +62,7 @@ def run(num_envs: int, queue: int, tasks, level: str, impl: str, seed: int, reco
     return jax.block_until_ready(jax.tree.map(lambda *x: jnp.concatenate(x), *parts))
 
   def queue_run():
-    return jax.block_until_ready(queued(eps, None, keys, order, jnp.int32(n_req)))
+    return jax.block_until_ready(queued(eps, None, keys, jnp.int32(n_req)))
 
   out = {}
   for mode, fn in (("lockstep", lockstep), ("queue", queue_run)):

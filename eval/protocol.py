@@ -151,14 +151,9 @@ def run_level(level: str, policy_factory, *, episodes_per_task: int = 200, num_e
   jobs, eps, keys, ok, attempt = _sample_level(ts, sampler, ts.names, episodes_per_task, num_envs,
                                                seed)
   t_sample = time.time() - t0
-  if queue > 1:
-    from vimajax import rollout_queue as rq
-    qrun = rq.make_queued_rollout(ts, policy, ex, num_envs=num_envs, observer=observer,
-                                  include_oracle_goals=include_oracle_goals)
-    tid_all = np.asarray([ts.task_id(j[0]) for j in jobs], np.int32)
-  else:
-    run = ro.make_rollout(ts, policy, ex, observer=observer,
-                          include_oracle_goals=include_oracle_goals)
+  from vimajax.rollout_queue import make_runner
+  run = make_runner(ts, policy, ex, num_envs=num_envs, queue=queue, observer=observer,
+                    include_oracle_goals=include_oracle_goals)
   n, cap = len(jobs), num_envs * queue
   succ, steps, trunc = np.zeros(n, bool), np.zeros(n, np.int32), np.zeros(n, bool)
   for s in range(0, n, cap):
@@ -166,12 +161,7 @@ def run_level(level: str, policy_factory, *, episodes_per_task: int = 200, num_e
     pad = np.concatenate([idx, np.repeat(idx[-1:], cap - len(idx))])
     batch = jax.tree.map(lambda x: jnp.asarray(x[pad]), eps)
     prompts = prompt_builder(batch, ts, keys[pad]) if policy.needs_prompt else None
-    if queue > 1:
-      order = jnp.asarray(rq.padded_order(ts, tid_all[pad], len(idx)))
-      rec = jax.device_get(qrun(batch, prompts, jnp.asarray(keys[pad]), order,
-                                jnp.int32(len(idx))))
-    else:
-      rec = jax.device_get(run(batch, prompts, jnp.asarray(keys[pad])))
+    rec = jax.device_get(run(batch, prompts, jnp.asarray(keys[pad]), len(idx)))
     m = len(idx)
     succ[idx] = np.asarray(rec.final_success)[:m] & ok[idx]
     steps[idx] = np.asarray(rec.steps)[:m]

@@ -10,7 +10,7 @@ import pytest
 from vimajax import policy as P
 from vimajax import rollout as R
 from vimajax.tasks import TaskError, episode_key
-from vimajax.tasks.base import Action
+from stuck_policy import stuck_on_visual_manipulation  # tests/stuck_policy.py
 
 MIXED = ("visual_manipulation", "rotate", "sweep_without_exceeding")
 
@@ -33,22 +33,6 @@ def _episodes(ts, sampler, names, offset=0):
   return eps, keys
 
 
-def _half_oracle(ts, traces):
-  """The oracle on rotate and the sweep; on visual_manipulation a pick of empty table (stuck)."""
-  oracle = P.oracle_policy(ts)
-  stuck_id = ts.task_id("visual_manipulation")
-
-  def act(carry, obs, key):
-    traces.append(1)  # runs at trace time only
-    carry, a = oracle.act(carry, obs, key)
-    ident = jnp.array([0.0, 0.0, 0.0, 1.0])
-    none = Action(jnp.array([0.25, -0.5]), ident, jnp.array([0.25, -0.5]), ident)
-    stuck = carry.task_id == stuck_id
-    return carry, jax.tree.map(lambda x, y: jnp.where(stuck, x, y), none, a)
-
-  return P.Policy("half_oracle", oracle.init_carry, act)
-
-
 def test_taskset_limits_and_errors(taskset):
   # eval limit = oracle_max_steps + 2 bonus steps (vima-bench §6.8)
   assert taskset.limits.tolist() == [5, 5, 10] and taskset.max_steps == 10
@@ -64,7 +48,7 @@ def test_taskset_limits_and_errors(taskset):
 
 def test_mixed_batch_one_program(taskset, sampler):
   traces = []
-  run = R.make_rollout(taskset, _half_oracle(taskset, traces), R.KinematicExecutor())
+  run = R.make_rollout(taskset, stuck_on_visual_manipulation(taskset, traces), R.KinematicExecutor())
   names = ["visual_manipulation", "rotate", "sweep_without_exceeding", "rotate"]
   eps, keys = _episodes(taskset, sampler, names)
   rec = jax.device_get(run(eps, None, keys))
@@ -141,7 +125,7 @@ def test_random_agent_end_to_end(taskset, sampler):
     # images, prompts and the agent's carry follow each request
     from vimajax.rollout_queue import make_queued_rollout
     qrun = make_queued_rollout(ts, agent, R.KinematicExecutor(), num_envs=1, observer=obs)
-    qrec = jax.device_get(qrun(eps, prompts, keys, jnp.asarray([1, 0], jnp.int32), 2))
+    qrec = jax.device_get(qrun(eps, prompts, keys, 2, jnp.asarray([1, 0], jnp.int32)))
   finally:
     obs.close()
   assert run._cache_size() == 1

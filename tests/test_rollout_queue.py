@@ -14,7 +14,7 @@ from vimajax import policy as P
 from vimajax import rollout as R
 from vimajax import rollout_queue as Q
 from vimajax.tasks import TaskError, episode_key
-from vimajax.tasks.base import Action
+from stuck_policy import stuck_on_visual_manipulation  # tests/stuck_policy.py
 
 TASKS = ("visual_manipulation", "rearrange_then_restore", "sweep_without_exceeding")
 
@@ -25,21 +25,6 @@ def _episodes(ts, names, offset=0):
   eps = R.make_sampler(ts)(keys, tids)
   assert np.asarray(eps.ok).all()
   return eps, jax.vmap(lambda k: jax.random.fold_in(k, 7))(keys)
-
-
-def _stuck_on_first_task(ts):
-  """The oracle, except on visual_manipulation: a pick of empty table (runs to the step limit)."""
-  oracle = P.oracle_policy(ts)
-  stuck_id = ts.task_id("visual_manipulation")
-
-  def act(carry, obs, key):
-    carry, a = oracle.act(carry, obs, key)
-    ident = jnp.array([0.0, 0.0, 0.0, 1.0])
-    none = Action(jnp.array([0.25, -0.5]), ident, jnp.array([0.25, -0.5]), ident)
-    stuck = carry.task_id == stuck_id
-    return carry, jax.tree.map(lambda x, y: jnp.where(stuck, x, y), none, a)
-
-  return P.Policy("stuck_first", oracle.init_carry, act)
 
 
 def assert_same_records(q, ref, rows=None):
@@ -57,7 +42,7 @@ def assert_same_records(q, ref, rows=None):
 @pytest.fixture(scope="module")
 def kinematic():
   ts = R.TaskSet(TASKS, "train", bonus_steps=0, construction_limit=False)
-  pol = _stuck_on_first_task(ts)
+  pol = stuck_on_visual_manipulation(ts)
   names = [TASKS[i % 3] for i in range(9)]
   eps, keys = _episodes(ts, names, offset=1)
   ref = R.make_rollout(ts, pol, R.KinematicExecutor(), include_oracle_goals=True)(eps, None, keys)
@@ -71,17 +56,20 @@ def test_kinematic_queue_equals_lockstep(kinematic):
   steps = np.asarray(ref.steps)
   assert steps.max() > 2 and (steps == 1).any()  # mixed lengths, so slots refill unevenly
   assert np.asarray(ref.truncated).any() and np.asarray(ref.final_success).any()
-  order = Q.claim_order(ts, np.asarray(eps.task_id))
-  assert np.asarray(ts.limits)[np.asarray(ts.branch_of)[np.asarray(eps.task_id)[order]]].tolist() \
-      == sorted(np.asarray(ref.limit).tolist(), reverse=True)
-  for o in (order, np.arange(9)[::-1].astype(np.int32)):
-    assert_same_records(run(eps, None, keys, o, 9), ref)
+  order = np.asarray(Q.claim_order(ts, eps.task_id, 9))  # the default: longest limit first
+  assert np.asarray(ref.limit)[order].tolist() == sorted(np.asarray(ref.limit).tolist(), reverse=True)
+  assert sorted(order.tolist()) == list(range(9))
+  for o in (None, np.arange(9)[::-1].astype(np.int32)):
+    assert_same_records(run(eps, None, keys, 9, o), ref)
 
 
 def test_padding_rows_stay_empty(kinematic):
   ts, eps, keys, ref, run = kinematic
   order = np.asarray([4, 0, 7, 2, 5, 1, 3, 6, 8], np.int32)
-  q = run(eps, None, keys, order, 5)
+  q = run(eps, None, keys, 5, order)
+  # the default order runs the first `count` rows and leaves the rest
+  assert_same_records(run(eps, None, keys, 4), jax.tree.map(lambda x: np.asarray(x)[:4], ref),
+                      rows=np.arange(4))
   ran = order[:5]
   assert_same_records(q, jax.tree.map(lambda x: np.asarray(x)[ran], ref), rows=ran)
   idle = order[5:]
@@ -91,5 +79,7 @@ def test_padding_rows_stay_empty(kinematic):
 def test_bad_slot_count(kinematic):
   ts, eps, keys, _, _ = kinematic
   with pytest.raises(TaskError, match="num_envs"):
-    Q.queued_rollout(ts, P.oracle_policy(ts), R.KinematicExecutor(), eps, None, keys,
-                     np.arange(9), 9, num_envs=10)
+    Q.queued_rollout(ts, P.oracle_policy(ts), R.KinematicExecutor(), eps, None, keys, 9,
+                     num_envs=10)
+  with pytest.raises(TaskError, match="queue"):
+    Q.make_runner(ts, P.oracle_policy(ts), R.KinematicExecutor(), num_envs=3, queue=0)

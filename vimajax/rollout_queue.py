@@ -31,7 +31,6 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from vimajax import rollout as R
 from vimajax.tasks import TaskError
@@ -61,26 +60,22 @@ def _select(take, new, old, per_env):
   return jax.tree_util.tree_map_with_path(one, new, old)
 
 
-def claim_order(taskset: R.TaskSet, task_ids) -> np.ndarray:
-  """Host: request indices by step limit, longest first (stable), the default `order`."""
-  lim = taskset.limits[np.asarray(taskset.branch_of)[np.asarray(task_ids)]]
-  return np.argsort(-lim, kind="stable").astype(np.int32)
+def claim_order(taskset: R.TaskSet, task_ids, count):
+  """Traced: the default `order`: the first `count` rows by step limit, longest first (stable),
+  then the padding rows. task_ids int [R], count int [] -> int32 [R]."""
+  lim = jax.vmap(taskset.limit)(task_ids)
+  lim = jnp.where(jnp.arange(task_ids.shape[0]) < count, lim, -1)
+  return jnp.argsort(-lim, stable=True).astype(jnp.int32)
 
 
-def padded_order(taskset: R.TaskSet, task_ids, count: int) -> np.ndarray:
-  """Host: `order` for a call whose first `count` of len(task_ids) rows are real requests: those by
-  `claim_order`, then the padding rows (never claimed when the call passes `count`)."""
-  n = len(task_ids)
-  real = claim_order(taskset, np.asarray(task_ids)[:count])
-  return np.concatenate([real, np.arange(count, n, dtype=np.int32)])
-
-
-def queued_rollout(taskset: R.TaskSet, policy, executor, episodes, prompts, keys, order, count,
-                   *, num_envs: int, observer=None, include_oracle_goals: bool = False) -> R.Records:
+def queued_rollout(taskset: R.TaskSet, policy, executor, episodes, prompts, keys, count,
+                   order=None, *, num_envs: int, observer=None,
+                   include_oracle_goals: bool = False) -> R.Records:
   """R requests (leading axis R of episodes / prompts / keys) through `num_envs` slots.
 
-  order: int32 [R] permutation, the claim order; count: int32 [] how many entries of `order` to
-  run (traced: padding rows cost nothing). -> Records [R] (rows never claimed: zeros)."""
+  count: int32 [] how many entries of `order` to run (traced: padding rows cost nothing); order:
+  int32 [R] permutation, the claim order (None: `claim_order`, whose first `count` entries are the
+  first `count` rows). -> Records [R] (rows never claimed: zeros)."""
   if policy.needs_images and observer is None:
     raise TaskError(f"policy {policy.name!r} needs images: pass an observer")
   n_req = episodes.task_id.shape[0]
@@ -97,8 +92,9 @@ def queued_rollout(taskset: R.TaskSet, policy, executor, episodes, prompts, keys
   finish = jax.vmap(functools.partial(R._finish_step, taskset, executor, inc))
   poses = jax.vmap(executor.poses)
   step_key = jax.vmap(lambda k, s: jax.random.split(k, t_max)[s])
-  order = jnp.asarray(order, jnp.int32)
   count = jnp.minimum(jnp.asarray(count, jnp.int32), n_req)
+  order = claim_order(taskset, episodes.task_id, count) if order is None else jnp.asarray(
+      order, jnp.int32)
 
   first = jnp.where(slots < count, order[slots], -1)
   c0 = start(_rows(episodes, jnp.maximum(first, 0)), _rows(prompts, jnp.maximum(first, 0)), slots)
@@ -172,7 +168,23 @@ def queued_rollout(taskset: R.TaskSet, policy, executor, episodes, prompts, keys
 def make_queued_rollout(taskset: R.TaskSet, policy, executor, *, num_envs: int, observer=None,
                         include_oracle_goals: bool = False):
   """The queued rollout compiled once per (R, num_envs): (episodes [R], prompts [R] or None,
-  keys [R], order int32 [R], count int32 []) -> Records [R]. Executor set-up as `make_rollout`."""
+  keys [R], count int32 [], order int32 [R] or None) -> Records [R]. Executor set-up as
+  `make_rollout`."""
   executor = R.prepared_executor(taskset, executor)
   return jax.jit(functools.partial(queued_rollout, taskset, policy, executor, num_envs=num_envs,
                                    observer=observer, include_oracle_goals=include_oracle_goals))
+
+
+def make_runner(taskset: R.TaskSet, policy, executor, *, num_envs: int, queue: int,
+                observer=None, include_oracle_goals: bool = False):
+  """What gen, the oracle table and the protocol call: (episodes, prompts, keys, count) for a call
+  of num_envs x queue rows (padded; the first `count` are real) -> Records. queue > 1: the queued
+  rollout; queue 1: one lockstep batch (`rollout.make_rollout`, which runs the padding too)."""
+  if queue < 1:
+    raise TaskError(f"queue must be >= 1 (episodes per env slot per call); got {queue}")
+  kw = dict(observer=observer, include_oracle_goals=include_oracle_goals)
+  if queue > 1:
+    run = make_queued_rollout(taskset, policy, executor, num_envs=num_envs, **kw)
+    return lambda episodes, prompts, keys, count: run(episodes, prompts, keys, jnp.int32(count))
+  lock = R.make_rollout(taskset, policy, executor, **kw)
+  return lambda episodes, prompts, keys, count: lock(episodes, prompts, keys)

@@ -193,13 +193,9 @@ class SimSource(schema.EpisodeSource):
       from vimajax.policy import oracle_policy
       ts = R.TaskSet(names, level, bonus_steps=0, construction_limit=False)
       ex = R.KinematicExecutor() if self.executor == "kinematic" else R.PhysicsExecutor(self.world)
-      if self.queue > 1:
-        from vimajax.rollout_queue import make_queued_rollout
-        roll = make_queued_rollout(ts, oracle_policy(ts), ex, num_envs=self.num_envs,
-                                   include_oracle_goals=True)
-      else:
-        lock = R.make_rollout(ts, oracle_policy(ts), ex, include_oracle_goals=True)
-        roll = lambda eps, prompts, keys, order, count: lock(eps, prompts, keys)
+      from vimajax.rollout_queue import make_runner
+      roll = make_runner(ts, oracle_policy(ts), ex, num_envs=self.num_envs, queue=self.queue,
+                         include_oracle_goals=True)
       w = self.world
       qpos = jax.jit(jax.vmap(jax.vmap(functools.partial(world_qpos, w), (None, 0, 0))))
       self._programs[k] = (ts, R.make_sampler(ts), roll, qpos)
@@ -223,12 +219,10 @@ class SimSource(schema.EpisodeSource):
     n = len(requests)
     padded = requests + [requests[-1]] * (self.capacity - n)
     keys = jnp.asarray(request_keys([(r.task, r.attempt, r.seed) for r in padded], level))
-    tids = np.asarray([ts.task_id(r.task) for r in padded], np.int32)
-    eps = sampler(keys, jnp.asarray(tids))
+    tids = jnp.asarray([ts.task_id(r.task) for r in padded], jnp.int32)
+    eps = sampler(keys, tids)
     rkeys = jax.vmap(lambda k: jax.random.fold_in(k, 0x5EED))(keys)
-    from vimajax.rollout_queue import padded_order  # the real requests, longest limit first
-    order = padded_order(ts, tids, n)
-    rec = roll(eps, None, rkeys, jnp.asarray(order), jnp.int32(n))
+    rec = roll(eps, None, rkeys, n)
     qpos = qpos_fn(eps.layout, rec.obj_pos, rec.obj_quat)  # [B, T + 1, nq]
     host = lambda t: jax.tree.map(np.asarray, jax.device_get(t))
     eps, rec, qpos = host(eps), host(rec), np.asarray(qpos)
