@@ -10,8 +10,9 @@ tasks with L4's. Per task, episodes are attempts 0, 1, 2, ... of `episode_key(ta
 ORACLE_SEED)` whose sampling succeeded (Episode.ok), until `--seeds` are found (sampling failures
 are counted, "resampled"); each group's tasks run in mixed-task calls through ONE compiled rollout
 with the chosen executor: `--num-envs` x `--queue` episodes through the `--num-envs` slots of the
-episode queue (`vimajax.rollout_queue`, the physics default) or lockstep batches (`--queue 1`). Writes a markdown table (--out), a JSON with every
-count (--json) and rows to benchmarks/results.csv (--no-record to skip).
+episode queue (`vimajax.rollout_queue`, the physics default) or lockstep batches (`--queue 1`).
+Writes a markdown table (--out), a JSON with every count (--json) and rows to
+benchmarks/results.csv (--no-record to skip).
 """
 from __future__ import annotations
 
@@ -260,7 +261,8 @@ def main(argv=None) -> int:
     print("error: --seeds, --num-envs and --queue must be >= 1", file=sys.stderr)
     return 2
   executor = default_executor(a.backend) if a.executor == "auto" else a.executor
-  queue = a.queue if a.queue is not None else (4 if executor == "physics" else 1)
+  from vimajax.rollout_queue import DEFAULT_QUEUE
+  queue = a.queue if a.queue is not None else (DEFAULT_QUEUE if executor == "physics" else 1)
   world = None
   if executor == "physics":
     from vimajax.world import World, WorldConfig

@@ -200,7 +200,8 @@ def evaluate(levels, policy: str = "oracle", checkpoint: str | None = None, *,
   if episodes_per_task < 1 or num_envs < 1 or (queue is not None and queue < 1):
     raise ProtocolError("episodes_per_task, num_envs and queue must be >= 1")
   if queue is None:  # an agent's slot refill re-runs its prompt encoder (model.start) every step
-    queue = 4 if executor == "physics" and not checkpoint else 1
+    from vimajax.rollout_queue import DEFAULT_QUEUE
+    queue = DEFAULT_QUEUE if executor == "physics" and not checkpoint else 1
   method, size = "vima", paper_size or "200M"
   observer = prompt_builder = None
   if checkpoint:

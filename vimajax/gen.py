@@ -11,8 +11,8 @@ Episodes are a pure function of (task, partition, attempt, seed): each task has 
 attempts 0, 1, 2, ...; failed attempts are counted and discarded, and the task's first N successful
 attempts are its episodes, whatever the batch size. A source call takes num_envs x queue requests
 (the simulator queues Q episodes per env slot with physics, `vimajax.rollout_queue`); neither
-changes the episodes. Dataset slot j holds success j // n_tasks of
-task j % n_tasks, and shard s holds slots [s * shard_size, (s + 1) * shard_size). Rerunning with the
+changes the episodes. Dataset slot j holds success j // n_tasks of task j % n_tasks, and shard s
+holds slots [s * shard_size, (s + 1) * shard_size). Rerunning with the
 same arguments after a kill continues from the last committed shard and redoes identical work; other
 arguments against an existing directory are an error. See vimajax/data/store.py for the format.
 """

@@ -35,6 +35,8 @@ import jax.numpy as jnp
 from vimajax import rollout as R
 from vimajax.tasks import TaskError
 
+DEFAULT_QUEUE = 4  # episodes per env slot per call where callers queue by default (physics)
+
 
 def _rows(tree, idx):
   """Rows idx [B] of a per-request tree [R] (None stays None)."""

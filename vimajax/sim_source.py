@@ -70,7 +70,8 @@ def default_queue(executor: str, num_envs: int) -> int:
   """Episodes per env slot per call: the physics executor queues (episode-level continuous
   batching, `vimajax.rollout_queue`) up to 4 per slot and at most 16384 per call (host memory of
   the rendered frames); the kinematic executor runs lockstep (1)."""
-  return max(1, min(4, MAX_CALL_EPISODES // num_envs)) if executor == "physics" else 1
+  from vimajax.rollout_queue import DEFAULT_QUEUE
+  return max(1, min(DEFAULT_QUEUE, MAX_CALL_EPISODES // num_envs)) if executor == "physics" else 1
 
 
 def world_qpos(world, layout, pos, quat):
