@@ -82,7 +82,7 @@ stage_oracles() {
 stage_eval() {
   python3 -m benchmarks.eval --part "${EVAL_PARTS:-oracle,agent}" --size 20M \
     --episodes-per-task "${EVAL_EPISODES:-200}" --num-envs "${EVAL_ENVS:-1024}" --out "$ART/eval" \
-    $(qopt "${EVAL_QUEUE:-}") --json "$ART/eval.json"
+    $(qopt "${EVAL_QUEUE:-}") ${EVAL_AGENT_QUEUE:+--agent-queue "$EVAL_AGENT_QUEUE"} --json "$ART/eval.json"
 }
 # Lockstep batches against the episode queue, oracle rollout only (no rendering or writing). It
 # writes the faster queue to /tmp/rq_choice ("1" first, so a run cut by its limit picks lockstep);

@@ -136,13 +136,15 @@ def _set(dst, idx, val):
 def run_level(level: str, policy_factory, *, episodes_per_task: int = 200, num_envs: int = 64,
               variant: str | None = None, executor="kinematic", observer=None, prompt_builder=None,
               tasks=None, seed: int = EVAL_SEED, log=print,
-              include_oracle_goals: bool = False, queue: int = 1) -> tuple[dict, dict]:
+              include_oracle_goals: bool = False, queue: int = 1,
+              start_lanes: int | None = None) -> tuple[dict, dict]:
   """One level -> ({task: cell}, info). policy_factory(taskset) -> Policy; prompt_builder(episodes,
   taskset, keys) -> PromptObs [B] for policies that need a prompt. include_oracle_goals: goal
   updates also test the oracle-only goals (tasks 04/05), as in data generation; the oracle needs it
   (spec 7.4: with them skipped, a moved conflict distractor's goal is never removed). queue > 1:
   calls of num_envs x queue episodes through the num_envs slots of `vimajax.rollout_queue` (the
-  same episodes as lockstep batches, without waiting for each batch's slowest env)."""
+  same episodes as lockstep batches, without waiting for each batch's slowest env); start_lanes:
+  at most this many slots start an episode per step (`rollout_queue.queued_rollout`; None: all)."""
   t0 = time.time()
   ts, notes = level_taskset(level, tasks, variant)
   policy = policy_factory(ts)
@@ -153,7 +155,7 @@ def run_level(level: str, policy_factory, *, episodes_per_task: int = 200, num_e
   t_sample = time.time() - t0
   from vimajax.rollout_queue import make_runner
   run = make_runner(ts, policy, ex, num_envs=num_envs, queue=queue, observer=observer,
-                    include_oracle_goals=include_oracle_goals)
+                    include_oracle_goals=include_oracle_goals, start_lanes=start_lanes)
   n, cap = len(jobs), num_envs * queue
   succ, steps, trunc = np.zeros(n, bool), np.zeros(n, np.int32), np.zeros(n, bool)
   for s in range(0, n, cap):
@@ -176,7 +178,7 @@ def run_level(level: str, policy_factory, *, episodes_per_task: int = 200, num_e
     if notes:
       cells[name]["variant"] = notes[name]
   info = dict(wall_s=time.time() - t0, sample_s=t_sample, max_steps=ts.max_steps,
-              num_envs=num_envs, queue=queue, tasks=list(ts.names),
+              num_envs=num_envs, queue=queue, start_lanes=start_lanes, tasks=list(ts.names),
               include_oracle_goals=include_oracle_goals)
   log(f"{level}: {', '.join(f'{k} {tables.truncate1(tables.rate(c)):.1f}' for k, c in cells.items())}"
       f" | mean {tables.level_mean(tables.rate(c) for c in cells.values()):.1f} "
@@ -188,20 +190,25 @@ def evaluate(levels, policy: str = "oracle", checkpoint: str | None = None, *,
              episodes_per_task: int = 200, num_envs: int = 64, out: str | None = None,
              variant: str | None = None, executor: str = "kinematic", paper_size: str | None = None,
              tasks=None, seed: int = EVAL_SEED, log=print, backend: str = "auto",
-             queue: int | None = None) -> dict:
+             queue: int | None = None, start_lanes: int | None = None) -> dict:
   """The protocol over `levels` (names or a spec string); writes tables under `out` if given.
   queue: episodes per env slot per call (`run_level`; None: 4 for the oracle and random policies
-  with the physics executor, else 1: in the queue, `policy.init_carry` runs for every slot at every
-  step, which for an agent is a prompt encoding)."""
+  with the physics executor, else 1). start_lanes: slots that may start an episode per step in the
+  queue (None: all for the oracle and random, whose carry is free; num_envs // 2 for an agent,
+  whose carry is a prompt encoding)."""
   levels = parse_levels(levels) if isinstance(levels, str) else [parse_levels(l)[0] for l in levels]
   variant = variants.check_variant(variant)
   if executor not in EXECUTORS:
     raise ProtocolError(f"unknown executor {executor!r}; valid: {', '.join(EXECUTORS)}")
   if episodes_per_task < 1 or num_envs < 1 or (queue is not None and queue < 1):
     raise ProtocolError("episodes_per_task, num_envs and queue must be >= 1")
+  if start_lanes is not None and not 1 <= start_lanes <= num_envs:
+    raise ProtocolError(f"start_lanes must be in 1..num_envs={num_envs}; got {start_lanes}")
   if queue is None:  # an agent's slot refill re-runs its prompt encoder (model.start) every step
     from vimajax.rollout_queue import DEFAULT_QUEUE
     queue = DEFAULT_QUEUE if executor == "physics" and not checkpoint else 1
+  if start_lanes is None and checkpoint and queue > 1:
+    start_lanes = max(1, num_envs // 2)
   method, size = "vima", paper_size or "200M"
   observer = prompt_builder = None
   if checkpoint:
@@ -226,9 +233,10 @@ def evaluate(levels, policy: str = "oracle", checkpoint: str | None = None, *,
     results[level], infos[level] = run_level(
         level, factory, episodes_per_task=episodes_per_task, num_envs=num_envs, variant=variant,
         executor=ex, observer=observer, prompt_builder=prompt_builder, tasks=tasks, seed=seed,
-        log=log, include_oracle_goals=name == "oracle", queue=queue)
+        log=log, include_oracle_goals=name == "oracle", queue=queue, start_lanes=start_lanes)
   meta = dict(policy=name, checkpoint=checkpoint, variant=variant, executor=executor,
-              episodes_per_task=episodes_per_task, num_envs=num_envs, queue=queue, seed=seed,
+              episodes_per_task=episodes_per_task, num_envs=num_envs, queue=queue,
+              start_lanes=start_lanes, seed=seed,
               wall_s=time.time() - t0, levels=infos, device=str(jax.devices()[0]),
               title=f"{name} ({executor} executor{', ' + variant if variant else ''})")
   summary = dict(meta=meta, levels=results, means={
@@ -325,12 +333,15 @@ def main(argv=None) -> int:
   p.add_argument("--tasks", default=None, help="comma list: only these tasks of each level")
   p.add_argument("--queue", type=int, default=None,
                  help="episodes per env slot per call (default: 4 with physics, 1 = lockstep)")
+  p.add_argument("--start-lanes", type=int, default=None,
+                 help="queue: slots that may start an episode per step (default: all; an agent "
+                      "num_envs // 2)")
   a = p.parse_args(argv)
   try:
     s = evaluate(a.levels, a.policy, a.checkpoint, episodes_per_task=a.episodes_per_task,
                  num_envs=a.num_envs, out=a.out, variant=a.variant, executor=a.executor,
                  paper_size=a.paper_size, tasks=a.tasks.split(",") if a.tasks else None,
-                 backend=a.backend, queue=a.queue,
+                 backend=a.backend, queue=a.queue, start_lanes=a.start_lanes,
                  log=lambda m: print(m, flush=True))
   except ValueError as e:
     print(f"error: {e}", file=sys.stderr)

@@ -126,6 +126,13 @@ def test_random_agent_end_to_end(taskset, sampler):
     from vimajax.rollout_queue import make_queued_rollout
     qrun = make_queued_rollout(ts, agent, R.KinematicExecutor(), num_envs=1, observer=obs)
     qrec = jax.device_get(qrun(eps, prompts, keys, 2, jnp.asarray([1, 0], jnp.int32)))
+    # two slots, one start lane: the third request (episode 0 again) gets its carry in the loop,
+    # computed for that lane alone and scattered into its slot
+    rows = np.asarray([0, 1, 0])
+    take = lambda t: jax.tree.map(lambda x: x[rows], t)
+    lrun = make_queued_rollout(ts, agent, R.KinematicExecutor(), num_envs=2, observer=obs,
+                               start_lanes=1)
+    lrec = jax.device_get(lrun(take(eps), take(prompts), keys[rows], 3))
   finally:
     obs.close()
   assert run._cache_size() == 1
@@ -137,5 +144,8 @@ def test_random_agent_end_to_end(taskset, sampler):
   np.testing.assert_array_equal(a.pose0_position, rec2.action.pose0_position)  # argmax: deterministic
   for f in ("acted", "success", "failure", "obj_pos", "steps", "final_success", "truncated"):
     np.testing.assert_array_equal(getattr(qrec, f), getattr(rec, f), err_msg=f)
+    np.testing.assert_array_equal(getattr(lrec, f), np.asarray(getattr(rec, f))[rows], err_msg=f)
   acted = np.asarray(rec.acted)
   np.testing.assert_array_equal(qrec.action.pose1_position[acted], a.pose1_position[acted])
+  np.testing.assert_array_equal(lrec.action.pose1_position[acted[rows]],
+                                a.pose1_position[rows][acted[rows]])

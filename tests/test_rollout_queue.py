@@ -83,3 +83,39 @@ def test_bad_slot_count(kinematic):
                      num_envs=10)
   with pytest.raises(TaskError, match="queue"):
     Q.make_runner(ts, P.oracle_policy(ts), R.KinematicExecutor(), num_envs=3, queue=0)
+
+
+@pytest.mark.parametrize("lanes", [1, 2])
+def test_start_lanes_give_the_same_records(kinematic, lanes):
+  """At most `lanes` slots claim per tick and only their carries are computed; the oracle's carry
+  is its episode, so a carry scattered to the wrong slot would change the actions."""
+  ts, eps, keys, ref, _ = kinematic
+  pol = stuck_on_visual_manipulation(ts)
+
+  def init_carry(episode, prompt):
+    return pol.init_carry(episode, prompt)
+
+  counted = P.Policy(pol.name, init_carry, pol.act)
+  batched = []
+  vm = jax.vmap
+
+  def spy_vmap(f, *a, **k):
+    g = vm(f, *a, **k)
+    if f is init_carry:
+      return lambda ep, pr: (batched.append(ep.task_id.shape[0]), g(ep, pr))[1]
+    return g
+
+  with pytest.MonkeyPatch.context() as mp:
+    mp.setattr(Q.jax, "vmap", spy_vmap)
+    run = Q.make_queued_rollout(ts, counted, R.KinematicExecutor(), num_envs=3,
+                                include_oracle_goals=True, start_lanes=lanes)
+    q = run(eps, None, keys, 9)
+  assert batched == [lanes]  # the in-loop carries: `lanes` of them, not one per slot
+  assert_same_records(q, ref)
+
+
+def test_bad_start_lanes(kinematic):
+  ts, eps, keys, _, _ = kinematic
+  with pytest.raises(TaskError, match="start_lanes"):
+    Q.queued_rollout(ts, P.oracle_policy(ts), R.KinematicExecutor(), eps, None, keys, 9,
+                     num_envs=3, start_lanes=4)

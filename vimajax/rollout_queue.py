@@ -16,8 +16,10 @@ padding and stay empty.
 
 Cost: besides one `executor.execute` per tick, every tick runs `_start` (world reset, task state,
 `policy.init_carry`) for all B slots and keeps it where a slot takes a request. A reset is one
-forward pass (~1/150 of a primitive's physics); the oracle's carry is free, but a learned agent's
-`init_carry` encodes the prompt, so eval queues agents only when asked (`--queue`).
+forward pass (~1/150 of a primitive's physics) and the oracle's carry is free, but a learned
+agent's `init_carry` encodes the prompt. `start_lanes=K` bounds that: at most K slots claim per
+tick and only their carries are computed (gathered, then scattered back); a free slot past the K
+lanes waits one tick. Set K near the number of episodes that end per tick (B / mean steps).
 
 Each episode's result depends only on its own request: the same step keys (split of its key into
 `max_steps`), the same reset, the same per-env physics as in `batched_rollout`, so the Records
@@ -27,6 +29,7 @@ acted False); the actions there are zeros (the lockstep rollout leaves garbage).
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -72,24 +75,35 @@ def claim_order(taskset: R.TaskSet, task_ids, count):
 
 def queued_rollout(taskset: R.TaskSet, policy, executor, episodes, prompts, keys, count,
                    order=None, *, num_envs: int, observer=None,
-                   include_oracle_goals: bool = False) -> R.Records:
+                   include_oracle_goals: bool = False, start_lanes: int | None = None) -> R.Records:
   """R requests (leading axis R of episodes / prompts / keys) through `num_envs` slots.
 
   count: int32 [] how many entries of `order` to run (traced: padding rows cost nothing); order:
   int32 [R] permutation, the claim order (None: `claim_order`, whose first `count` entries are the
-  first `count` rows). -> Records [R] (rows never claimed: zeros)."""
+  first `count` rows). start_lanes: at most this many slots take a request per tick (None: all
+  num_envs); the policy carry (`init_carry`, a prompt encoding for an agent) is then computed for
+  those lanes only, gathered and scattered back, while the world reset still runs for every slot.
+  A free slot beyond the lanes waits a tick; the Records do not change. -> Records [R] (rows
+  never claimed: zeros)."""
   if policy.needs_images and observer is None:
     raise TaskError(f"policy {policy.name!r} needs images: pass an observer")
   n_req = episodes.task_id.shape[0]
   b = num_envs
   if not 1 <= b <= n_req:
     raise TaskError(f"need 1 <= num_envs <= requests; got num_envs={b}, {n_req} requests")
+  lanes = b if start_lanes is None else start_lanes
+  if not 1 <= lanes <= b:
+    raise TaskError(f"start_lanes must be in 1..num_envs={b}; got {start_lanes}")
   inc, t_max = include_oracle_goals, taskset.max_steps
   check = taskset.constraint_check
   per_env = _per_env_predicate(executor)
   slots = jnp.arange(b, dtype=jnp.int32)
   limits = jax.vmap(taskset.limit)(episodes.task_id)
   start = jax.vmap(functools.partial(R._start, taskset, policy, executor, inc))
+  # with lanes: the fresh world for every slot, the policy carry for the claiming lanes only
+  no_carry = dataclasses.replace(policy, init_carry=lambda episode, prompt: None)
+  start_world = jax.vmap(functools.partial(R._start, taskset, no_carry, executor, inc))
+  init_carry = jax.vmap(policy.init_carry)
   act = jax.vmap(functools.partial(R._act, policy, executor, observer))
   finish = jax.vmap(functools.partial(R._finish_step, taskset, executor, inc))
   poses = jax.vmap(executor.poses)
@@ -137,21 +151,31 @@ def queued_rollout(taskset: R.TaskSet, policy, executor, episodes, prompts, keys
     out = dict(out, succ=out["succ"].at[row_e].set(c2.succ, mode="drop"),
                fail=out["fail"].at[row_e].set(c2.fail, mode="drop"),
                steps=out["steps"].at[row_e].set(c2.steps, mode="drop"))
-    # ended slots take the next requests in `order`
-    pos = nxt + jnp.cumsum(ended, dtype=jnp.int32) - 1
-    take = ended & (pos < count)
+    # free slots (just ended, or waiting for a lane) take the next requests in `order`
+    free = ended | (rid < 0)
+    rank = jnp.cumsum(free, dtype=jnp.int32)
+    pos = nxt + rank - 1
+    take = free & (pos < count) & (rank <= lanes)
     new_rid = jnp.where(take, order[jnp.clip(pos, 0, n_req - 1)], -1)
-    fresh = start(_rows(episodes, jnp.maximum(new_rid, 0)),
-                  _rows(prompts, jnp.maximum(new_rid, 0)), slots)
+    got = _rows(episodes, jnp.maximum(new_rid, 0)), _rows(prompts, jnp.maximum(new_rid, 0))
+    if lanes == b:
+      fresh = start(*got, slots)
+    else:
+      lane = jnp.nonzero(take, size=lanes, fill_value=b)[0]  # the claiming slots (b: none)
+      lrid = jnp.maximum(new_rid[jnp.minimum(lane, b - 1)], 0)
+      pc = init_carry(_rows(episodes, lrid), _rows(prompts, lrid))
+      pc = jax.tree.map(lambda o, n: o.at[lane].set(n, mode="drop"), c2.pc, pc)
+      fresh = start_world(*got, slots).replace(pc=pc)
     c3 = _select(take, fresh, c2, per_env)
     pf, qf = poses(fresh.es)
     row_f = jnp.where(take, new_rid, n_req)
     out = dict(out, obj_pos=out["obj_pos"].at[row_f, 0].set(pf, mode="drop"),
                obj_quat=out["obj_quat"].at[row_f, 0].set(qf, mode="drop"))
-    rid = jnp.where(ended, new_rid, rid)
+    rid = jnp.where(free, new_rid, rid)
     return c3, rid, nxt + jnp.sum(take, dtype=jnp.int32), out
 
-  out = jax.lax.while_loop(lambda cr: jnp.any(cr[1] >= 0), body, carry0)[-1]
+  more = lambda cr: jnp.any(cr[1] >= 0) | (cr[2] < count)
+  out = jax.lax.while_loop(more, body, carry0)[-1]
   # past an episode's last step: latched flags and frozen poses, as in the lockstep scan
   steps = out["steps"]
   after = jnp.arange(t_max)[None, :] >= steps[:, None]  # [R, T]
@@ -168,25 +192,29 @@ def queued_rollout(taskset: R.TaskSet, policy, executor, episodes, prompts, keys
 
 
 def make_queued_rollout(taskset: R.TaskSet, policy, executor, *, num_envs: int, observer=None,
-                        include_oracle_goals: bool = False):
+                        include_oracle_goals: bool = False, start_lanes: int | None = None):
   """The queued rollout compiled once per (R, num_envs): (episodes [R], prompts [R] or None,
   keys [R], count int32 [], order int32 [R] or None) -> Records [R]. Executor set-up as
   `make_rollout`."""
   executor = R.prepared_executor(taskset, executor)
   return jax.jit(functools.partial(queued_rollout, taskset, policy, executor, num_envs=num_envs,
-                                   observer=observer, include_oracle_goals=include_oracle_goals))
+                                   observer=observer, include_oracle_goals=include_oracle_goals,
+                                   start_lanes=start_lanes))
 
 
 def make_runner(taskset: R.TaskSet, policy, executor, *, num_envs: int, queue: int,
-                observer=None, include_oracle_goals: bool = False):
+                observer=None, include_oracle_goals: bool = False,
+                start_lanes: int | None = None):
   """What gen, the oracle table and the protocol call: (episodes, prompts, keys, count) for a call
   of num_envs x queue rows (padded; the first `count` are real) -> Records. queue > 1: the queued
-  rollout; queue 1: one lockstep batch (`rollout.make_rollout`, which runs the padding too)."""
+  rollout (start_lanes: `queued_rollout`); queue 1: one lockstep batch (`rollout.make_rollout`,
+  which runs the padding too)."""
   if queue < 1:
     raise TaskError(f"queue must be >= 1 (episodes per env slot per call); got {queue}")
   kw = dict(observer=observer, include_oracle_goals=include_oracle_goals)
   if queue > 1:
-    run = make_queued_rollout(taskset, policy, executor, num_envs=num_envs, **kw)
+    run = make_queued_rollout(taskset, policy, executor, num_envs=num_envs,
+                              start_lanes=start_lanes, **kw)
     return lambda episodes, prompts, keys, count: run(episodes, prompts, keys, jnp.int32(count))
   lock = R.make_rollout(taskset, policy, executor, **kw)
   return lambda episodes, prompts, keys, count: lock(episodes, prompts, keys)
