@@ -87,12 +87,13 @@ def main(argv=None) -> int:
     report["parts"][part] = dict(policy=name, wall_s=wall, protocol_wall_s=s["meta"]["wall_s"],
                                  means=s["means"], levels=lv, files=s.get("files"),
                                  episodes_per_task=a.episodes_per_task, num_envs=a.num_envs,
-                                 queue=s["meta"]["queue"])
+                                 queue=s["meta"]["queue"], start_lanes=s["meta"]["start_lanes"])
     print(f"[eval {part}] {name}: {wall:.1f} s wall (protocol {s['meta']['wall_s']:.1f} s); "
           f"means {s['means']}", flush=True)
     if a.record:
       cfg = dict(levels=a.levels, episodes_per_task=a.episodes_per_task, executor=a.executor,
-                 policy=name, tasks=a.tasks or "all", queue=s["meta"]["queue"])
+                 policy=name, tasks=a.tasks or "all", queue=s["meta"]["queue"],
+                 start_lanes=s["meta"]["start_lanes"])
       from vimajax.sim_source import resolve_impl
       backend = resolve_impl(a.backend) if a.executor == "physics" else "kinematic"
       results.append("eval", f"protocol_wall_s/{name}", s["meta"]["wall_s"], "s", backend=backend,
