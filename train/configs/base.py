@@ -52,7 +52,10 @@ def make_config(model: str = "vima", size: str = "2M", quick: bool = False) -> m
   c.gen.source = "auto"  # vimajax.gen source: simulator if available, else synthetic
   c.gen.num_envs = 16  # episodes per generator call
   c.batch_size = 128  # global batch of trajectories (16/GPU x 8 GPUs in the paper, [I #9])
-  c.t_buckets = (4, 8, 16)  # episodes padded in time to the smallest bucket >= longest in batch
+  # episodes padded in time to the smallest bucket >= longest in batch (one compile per bucket
+  # used); (1, 2, 4, 8, 16) keeps ~81% of the padded step slots real on the oracle's lengths,
+  # (4, 8, 16) 41% (scripts/step_padding.py)
+  c.t_buckets = (1, 2, 4, 8, 16)
   c.bucket_window = 16  # length-sorting window, in batches (1 = no bucketing)
   c.obs_slots = 9  # object slots per view and step: MAX_OBJECTS + 1 augmentation slot
   c.prompt_slots = 8  # object slots per view of each prompt image
