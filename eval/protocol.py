@@ -7,8 +7,10 @@
 
 Per level, every task of the level (PARTITIONS, paper order) runs `episodes_per_task` episodes with
 the level's pools, in mixed-task batches of `num_envs` envs through ONE compiled rollout
-(`vimajax.rollout`: policy inference, executor and success checks in one `lax.scan`, no host round
-trip per step; the step limit is oracle_max_steps + 2). Results: per-task success, level means with
+(`vimajax.rollout_queue`: policy inference, executor and success checks in one `lax.while_loop`, no
+host round trip per step; the step limit is oracle_max_steps + 2). The levels share that program:
+it runs on `rollout_taskset`, all 17 tasks, since a task's level config reaches the rollout only
+through its step limit, the same at every level (the episodes are sampled per level). Results: per-task success, level means with
 the paper's truncation, and the paper's numbers beside (`eval.tables`). Agents are scored with
 the oracle-only goals of tasks 04/05 skipped (VIMA's default); the oracle runs with them included,
 as in data generation, because its first step there moves a conflict distractor whose goal would
@@ -92,6 +94,22 @@ def level_taskset(level: str, tasks=None, variant: str | None = None):
   return ro.TaskSet(names, level, configs=configs or None), notes
 
 
+def rollout_taskset(variant: str | None = None):
+  """The TaskSet the rollout of every level runs on: all tasks of L1-L4 (paper order), each with
+  its config at the first level that has it. The rollout reads a config only through the step
+  limit, so one compiled program serves all levels when every task's limit agrees across levels
+  (it does for the standard pools); None where a variant makes them differ (then per level)."""
+  first, limits = {}, {}
+  for level in EVAL_LEVELS:
+    ts, _ = level_taskset(level, None, variant)
+    for name, cfg, lim in zip(ts.names, ts.cfgs, ts.limits.tolist()):
+      if limits.setdefault(name, lim) != lim:
+        return None
+      first.setdefault(name, cfg)
+  names = sorted(first, key=lambda n: ro.TASK_NAMES.index(n))
+  return ro.TaskSet(names, None, configs=first)
+
+
 def _sample_level(ts, sampler, names, per_task, num_envs, seed):
   """Episodes of every (task, e) with retries -> (episode pytree [N] on host, keys [N], ok [N])."""
   jobs = [(n, e) for n in names for e in range(per_task)]
@@ -133,29 +151,42 @@ def _set(dst, idx, val):
   return dst
 
 
+def make_level_runner(ts, policy_factory, executor="kinematic", *, num_envs: int, queue: int = 1,
+                      observer=None, include_oracle_goals: bool = False,
+                      start_lanes: int | None = None):
+  """(policy, run) for `run_level`: `policy_factory(ts)` and its compiled rollout on TaskSet ts
+  (`rollout_queue.make_runner`); ts may be `rollout_taskset()`, shared by every level."""
+  from vimajax.rollout_queue import make_runner
+  policy = policy_factory(ts)
+  ex = ro.KinematicExecutor() if executor == "kinematic" else executor
+  return policy, make_runner(ts, policy, ex, num_envs=num_envs, queue=queue, observer=observer,
+                             include_oracle_goals=include_oracle_goals, start_lanes=start_lanes)
+
+
 def run_level(level: str, policy_factory, *, episodes_per_task: int = 200, num_envs: int = 64,
               variant: str | None = None, executor="kinematic", observer=None, prompt_builder=None,
               tasks=None, seed: int = EVAL_SEED, log=print,
               include_oracle_goals: bool = False, queue: int = 1,
-              start_lanes: int | None = None) -> tuple[dict, dict]:
+              start_lanes: int | None = None, runner=None) -> tuple[dict, dict]:
   """One level -> ({task: cell}, info). policy_factory(taskset) -> Policy; prompt_builder(episodes,
   taskset, keys) -> PromptObs [B] for policies that need a prompt. include_oracle_goals: goal
   updates also test the oracle-only goals (tasks 04/05), as in data generation; the oracle needs it
   (spec 7.4: with them skipped, a moved conflict distractor's goal is never removed). queue > 1:
   calls of num_envs x queue episodes through the num_envs slots of `vimajax.rollout_queue` (the
   same episodes as lockstep batches, without waiting for each batch's slowest env); start_lanes:
-  at most this many slots start an episode per step (`rollout_queue.queued_rollout`; None: all)."""
+  at most this many slots start an episode per step (`rollout_queue.queued_rollout`; None: all).
+  runner: (policy, run) from `make_level_runner` to reuse across levels (None: built here on the
+  level's TaskSet)."""
   t0 = time.time()
   ts, notes = level_taskset(level, tasks, variant)
-  policy = policy_factory(ts)
-  ex = ro.KinematicExecutor() if executor == "kinematic" else executor
   sampler = ro.make_sampler(ts)
   jobs, eps, keys, ok, attempt = _sample_level(ts, sampler, ts.names, episodes_per_task, num_envs,
                                                seed)
   t_sample = time.time() - t0
-  from vimajax.rollout_queue import make_runner
-  run = make_runner(ts, policy, ex, num_envs=num_envs, queue=queue, observer=observer,
-                    include_oracle_goals=include_oracle_goals, start_lanes=start_lanes)
+  policy, run = runner or make_level_runner(ts, policy_factory, executor, num_envs=num_envs,
+                                             queue=queue, observer=observer,
+                                             include_oracle_goals=include_oracle_goals,
+                                             start_lanes=start_lanes)
   n, cap = len(jobs), num_envs * queue
   succ, steps, trunc = np.zeros(n, bool), np.zeros(n, np.int32), np.zeros(n, bool)
   for s in range(0, n, cap):
@@ -229,14 +260,19 @@ def evaluate(levels, policy: str = "oracle", checkpoint: str | None = None, *,
     raise ProtocolError(f"unknown policy {policy!r}; valid: oracle, random (or --checkpoint DIR)")
   t0 = time.time()
   results, infos = {}, {}
+  inc = name == "oracle"
+  rts = rollout_taskset(variant)  # one compiled rollout for every level (None: one per level)
+  shared = None if rts is None else make_level_runner(
+      rts, factory, ex, num_envs=num_envs, queue=queue, observer=observer,
+      include_oracle_goals=inc, start_lanes=start_lanes)
   for level in levels:
     results[level], infos[level] = run_level(
         level, factory, episodes_per_task=episodes_per_task, num_envs=num_envs, variant=variant,
         executor=ex, observer=observer, prompt_builder=prompt_builder, tasks=tasks, seed=seed,
-        log=log, include_oracle_goals=name == "oracle", queue=queue, start_lanes=start_lanes)
+        log=log, include_oracle_goals=inc, queue=queue, start_lanes=start_lanes, runner=shared)
   meta = dict(policy=name, checkpoint=checkpoint, variant=variant, executor=executor,
               episodes_per_task=episodes_per_task, num_envs=num_envs, queue=queue,
-              start_lanes=start_lanes, seed=seed,
+              start_lanes=start_lanes, shared_rollout=rts is not None, seed=seed,
               wall_s=time.time() - t0, levels=infos, device=str(jax.devices()[0]),
               title=f"{name} ({executor} executor{', ' + variant if variant else ''})")
   summary = dict(meta=meta, levels=results, means={

@@ -205,3 +205,23 @@ def test_load_checkpoint_roundtrip(tmp_path):
                                           ag["params"], params)))
   with pytest.raises(protocol.ProtocolError, match="config.json"):
     protocol.load_checkpoint(tmp_path / "nothing")
+
+
+def test_levels_share_one_rollout_program():
+  """rollout_taskset: all 17 tasks with every level's step limits, so one compiled rollout serves
+  L1-L4; cells through it equal the per-level program's (step keys do not depend on max_steps)."""
+  rts = protocol.rollout_taskset()
+  assert len(rts.names) == 17 and rts.max_steps == max(
+      protocol.level_taskset(lv)[0].max_steps for lv in protocol.EVAL_LEVELS)
+  for lv in protocol.EVAL_LEVELS:
+    ts, _ = protocol.level_taskset(lv)
+    np.testing.assert_array_equal(rts.limits[rts.branch_of[ts.task_ids]], ts.limits)
+  factory = protocol.pol.oracle_policy
+  shared = protocol.make_level_runner(rts, factory, num_envs=4, include_oracle_goals=True)
+  for level, tasks in (("L1", ["rotate", "follow_order"]), ("L4", ["same_texture"])):
+    kw = dict(episodes_per_task=3, num_envs=4, tasks=tasks, executor="kinematic",
+              include_oracle_goals=True)
+    own = protocol.run_level(level, factory, **kw)[0]
+    assert protocol.run_level(level, factory, runner=shared, **kw)[0] == own, level
+  s = protocol.evaluate("L4", "oracle", episodes_per_task=1, num_envs=4, executor="kinematic")
+  assert s["meta"]["shared_rollout"] and s["means"] == {"L4": 100.0}

@@ -119,3 +119,16 @@ def test_bad_start_lanes(kinematic):
   with pytest.raises(TaskError, match="start_lanes"):
     Q.queued_rollout(ts, P.oracle_policy(ts), R.KinematicExecutor(), eps, None, keys, 9,
                      num_envs=3, start_lanes=4)
+
+
+def test_lockstep_runner_stops_early_and_skips_padding(kinematic):
+  """make_runner(queue=1): one request per slot (no refills), env b runs row b; the Records equal
+  the scan's, and rows past `count` are not run."""
+  ts, eps, keys, ref, _ = kinematic
+  pol = stuck_on_visual_manipulation(ts)
+  lock = Q.make_runner(ts, pol, R.KinematicExecutor(), num_envs=9, queue=1,
+                       include_oracle_goals=True)
+  assert_same_records(lock(eps, None, keys, 9), ref)
+  part = lock(eps, None, keys, 5)
+  assert_same_records(part, jax.tree.map(lambda x: np.asarray(x)[:5], ref), rows=np.arange(5))
+  assert not np.asarray(part.acted)[5:].any() and (np.asarray(part.steps)[5:] == 0).all()

@@ -296,6 +296,12 @@ def _finish_step(taskset, executor, include, episode, c: _Carry, pc2, es2, ts2, 
   return c.replace(es=es2, ts=ts2, pc=pc2, done=done2, succ=succ2, fail=fail2, steps=steps2)
 
 
+def step_key(key, step):
+  """The key of an episode's `step`: fold_in(key, step), independent of the TaskSet's max_steps
+  (so a task's episodes do not change with the other tasks of its batch or program)."""
+  return jax.random.fold_in(key, step)
+
+
 def batched_rollout(taskset: TaskSet, policy: Policy, executor, episodes: Episode, prompts, keys,
                     *, observer=None, include_oracle_goals: bool = False) -> Records:
   """A BATCH (leading axis B): reset, then `taskset.max_steps` scan steps of act -> clip ->
@@ -311,7 +317,8 @@ def batched_rollout(taskset: TaskSet, policy: Policy, executor, episodes: Episod
       episodes, prompts, jnp.arange(n, dtype=jnp.int32))
   pos0, quat0 = jax.vmap(executor.poses)(c0.es)
   check = taskset.constraint_check
-  step_keys = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, taskset.max_steps))(keys), 0, 1)
+  steps = jnp.arange(taskset.max_steps)
+  step_keys = jax.vmap(lambda s: jax.vmap(lambda k: step_key(k, s))(keys))(steps)  # [T, B]
 
   def body(c, k):
     pc2, a = jax.vmap(functools.partial(_act, policy, executor, observer))(episodes, c, k)

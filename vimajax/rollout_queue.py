@@ -21,8 +21,8 @@ agent's `init_carry` encodes the prompt. `start_lanes=K` bounds that: at most K 
 tick and only their carries are computed (gathered, then scattered back); a free slot past the K
 lanes waits one tick. Set K near the number of episodes that end per tick (B / mean steps).
 
-Each episode's result depends only on its own request: the same step keys (split of its key into
-`max_steps`), the same reset, the same per-env physics as in `batched_rollout`, so the Records
+Each episode's result depends only on its own request: the same step keys (`rollout.step_key`),
+the same reset, the same per-env physics as in `batched_rollout`, so the Records
 equal the lockstep ones on every executed step (tests/test_rollout_queue.py). The fields past an
 episode's last step follow the lockstep convention (success / failure latched, poses frozen,
 acted False); the actions there are zeros (the lockstep rollout leaves garbage).
@@ -91,6 +91,7 @@ def queued_rollout(taskset: R.TaskSet, policy, executor, episodes, prompts, keys
   b = num_envs
   if not 1 <= b <= n_req:
     raise TaskError(f"need 1 <= num_envs <= requests; got num_envs={b}, {n_req} requests")
+  refill = n_req > b  # static: with one request per slot this is lockstep that stops early
   lanes = b if start_lanes is None else start_lanes
   if not 1 <= lanes <= b:
     raise TaskError(f"start_lanes must be in 1..num_envs={b}; got {start_lanes}")
@@ -107,10 +108,11 @@ def queued_rollout(taskset: R.TaskSet, policy, executor, episodes, prompts, keys
   act = jax.vmap(functools.partial(R._act, policy, executor, observer))
   finish = jax.vmap(functools.partial(R._finish_step, taskset, executor, inc))
   poses = jax.vmap(executor.poses)
-  step_key = jax.vmap(lambda k, s: jax.random.split(k, t_max)[s])
+  step_key = jax.vmap(R.step_key)
   count = jnp.minimum(jnp.asarray(count, jnp.int32), n_req)
-  order = claim_order(taskset, episodes.task_id, count) if order is None else jnp.asarray(
-      order, jnp.int32)
+  if order is None:  # one request per slot: env b runs row b, as in `rollout.batched_rollout`
+    order = claim_order(taskset, episodes.task_id, count) if refill else slots
+  order = jnp.asarray(order, jnp.int32)
 
   first = jnp.where(slots < count, order[slots], -1)
   c0 = start(_rows(episodes, jnp.maximum(first, 0)), _rows(prompts, jnp.maximum(first, 0)), slots)
@@ -151,6 +153,8 @@ def queued_rollout(taskset: R.TaskSet, policy, executor, episodes, prompts, keys
     out = dict(out, succ=out["succ"].at[row_e].set(c2.succ, mode="drop"),
                fail=out["fail"].at[row_e].set(c2.fail, mode="drop"),
                steps=out["steps"].at[row_e].set(c2.steps, mode="drop"))
+    if not refill:  # one request per slot: nothing to claim
+      return c2, jnp.where(ended, -1, rid), nxt, out
     # free slots (just ended, or waiting for a lane) take the next requests in `order`
     free = ended | (rid < 0)
     rank = jnp.cumsum(free, dtype=jnp.int32)
@@ -207,14 +211,12 @@ def make_runner(taskset: R.TaskSet, policy, executor, *, num_envs: int, queue: i
                 start_lanes: int | None = None):
   """What gen, the oracle table and the protocol call: (episodes, prompts, keys, count) for a call
   of num_envs x queue rows (padded; the first `count` are real) -> Records. queue > 1: the queued
-  rollout (start_lanes: `queued_rollout`); queue 1: one lockstep batch (`rollout.make_rollout`,
-  which runs the padding too)."""
+  rollout (start_lanes: `queued_rollout`); queue 1: lockstep, one request per slot (the same
+  while_loop without refills: it ends when the last env is done instead of after `max_steps`
+  steps, and the padding rows are not run; Records as `rollout.batched_rollout`'s)."""
   if queue < 1:
     raise TaskError(f"queue must be >= 1 (episodes per env slot per call); got {queue}")
-  kw = dict(observer=observer, include_oracle_goals=include_oracle_goals)
-  if queue > 1:
-    run = make_queued_rollout(taskset, policy, executor, num_envs=num_envs,
-                              start_lanes=start_lanes, **kw)
-    return lambda episodes, prompts, keys, count: run(episodes, prompts, keys, jnp.int32(count))
-  lock = R.make_rollout(taskset, policy, executor, **kw)
-  return lambda episodes, prompts, keys, count: lock(episodes, prompts, keys)
+  run = make_queued_rollout(taskset, policy, executor, num_envs=num_envs, observer=observer,
+                            include_oracle_goals=include_oracle_goals,
+                            start_lanes=start_lanes if queue > 1 else None)
+  return lambda episodes, prompts, keys, count: run(episodes, prompts, keys, jnp.int32(count))

@@ -19,9 +19,9 @@ Only the frames and assets an episode uses are rendered and kept; the image fiel
 `PerEpisode` views that pad one episode on access, so a 16k-env batch fits in host memory.
 A call takes up to `capacity` = num_envs x `queue` requests. With queue > 1 (the physics default,
 `default_queue`) they run through the num_envs env slots of `vimajax.rollout_queue` (a slot whose
-episode ended takes the next request), else in lockstep (`rollout.make_rollout`). Calls are padded
-to `capacity` (copies of the last request: lockstep runs and discards them, the queue never claims
-them) and a program compiled for a task set also serves any subset of it; each episode's result
+episode ended takes the next request), else in lockstep (one request per slot, until the last env
+is done). Calls are padded to `capacity` (copies of the last request, never run: `count` tells
+the runner) and a program compiled for a task set also serves any subset of it; each episode's result
 depends only on its own request, so the queue does not change the data (tested).
 `timings` accumulates seconds per phase (rollout = oracle + physics, render, host) for benchmarks.
 """
