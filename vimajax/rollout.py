@@ -14,7 +14,10 @@ set fall to branch 0 (`TaskSet.check_ids` rejects them on the host first).
 Step limits (vima-bench §6.8): evaluation stops an env after `oracle_max_steps + bonus_steps`
 actions (bonus 2, VIMA's demo; the value read at construction, so follow_motion gets 4 + 2); data
 generation passes bonus_steps=0 and construction_limit=False. The scan runs `TaskSet.max_steps`
-steps; an env whose limit is smaller is masked as done.
+steps; an env whose limit is smaller is masked as done. Step s of an episode uses the key
+`step_key(key, s)` = fold_in(key, s), whatever the set's max_steps. gen, the oracle table and eval
+run the same per-env steps in `vimajax.rollout_queue`'s while_loop (lockstep that stops when the
+last env is done, or the episode queue); this scan is the reference those are tested against.
 
 Executors take a BATCH step (see the section below): the per-env parts (policy, task checks,
 reset) are written for ONE env and vmapped in `batched_rollout`; the executor alone sees the batch.
