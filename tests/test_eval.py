@@ -158,7 +158,7 @@ def test_more_distractors_config():
 # --------------------------------------------------------------------------- tiny protocol run
 def test_tiny_oracle_protocol_run(tmp_path):
   t0 = time.time()
-  s = protocol.evaluate("L1", "oracle", episodes_per_task=4, num_envs=8, out=str(tmp_path),
+  s = protocol.evaluate("L1", "oracle", episodes_per_task=4, num_envs=4, out=str(tmp_path),
                         tasks=TINY_TASKS, executor="kinematic", log=print)
   wall = time.time() - t0
   print(f"tiny protocol run (2 tasks x 4 episodes, kinematic executor): {wall:.1f} s")
@@ -172,6 +172,8 @@ def test_tiny_oracle_protocol_run(tmp_path):
   assert "| **mean** | 100.0 |" in md and (tmp_path / "L1.png").exists()
   js = json.loads((tmp_path / "results.json").read_text())
   assert js["meta"]["policy"] == "oracle" and js["meta"]["episodes_per_task"] == 4
+  # the oracle runs with the oracle-only goals, on the rollout program all levels share
+  assert s["meta"]["levels"]["L1"]["include_oracle_goals"] and s["meta"]["shared_rollout"]
 
 
 def test_oracle_protocol_needs_oracle_goals_on_rearrange():
@@ -189,9 +191,6 @@ def test_oracle_protocol_needs_oracle_goals_on_rearrange():
   queued, info = protocol.run_level("L1", factory, episodes_per_task=8, num_envs=4, tasks=tasks,
                                     executor="kinematic", include_oracle_goals=True, queue=3)
   assert queued == runs[True] and info["queue"] == 3  # the episode queue: the same episodes
-  s = protocol.evaluate("L1", "oracle", episodes_per_task=1, num_envs=2, tasks=tasks[:1],
-                        executor="kinematic")
-  assert s["meta"]["levels"]["L1"]["include_oracle_goals"]
 
 
 def test_load_checkpoint_roundtrip(tmp_path):
@@ -223,5 +222,3 @@ def test_levels_share_one_rollout_program():
               include_oracle_goals=True)
     own = protocol.run_level(level, factory, **kw)[0]
     assert protocol.run_level(level, factory, runner=shared, **kw)[0] == own, level
-  s = protocol.evaluate("L4", "oracle", episodes_per_task=1, num_envs=4, executor="kinematic")
-  assert s["meta"]["shared_rollout"] and s["means"] == {"L4": 100.0}

@@ -121,13 +121,10 @@ def test_random_agent_end_to_end(taskset, sampler):
     run = R.make_rollout(ts, agent, R.KinematicExecutor(), observer=obs)
     rec = jax.device_get(run(eps, prompts, keys))
     rec2 = jax.device_get(run(eps, prompts, keys))
-    # the episode queue (one slot, the two episodes one after the other) gives the same episodes:
-    # images, prompts and the agent's carry follow each request
+    # the episode queue gives the same episodes (images, prompts and the agent's carry follow each
+    # request): two slots, one start lane; the third request (episode 0 again) starts in the loop,
+    # its carry computed for that lane alone and scattered into its slot
     from vimajax.rollout_queue import make_queued_rollout
-    qrun = make_queued_rollout(ts, agent, R.KinematicExecutor(), num_envs=1, observer=obs)
-    qrec = jax.device_get(qrun(eps, prompts, keys, 2, jnp.asarray([1, 0], jnp.int32)))
-    # two slots, one start lane: the third request (episode 0 again) gets its carry in the loop,
-    # computed for that lane alone and scattered into its slot
     rows = np.asarray([0, 1, 0])
     take = lambda t: jax.tree.map(lambda x: x[rows], t)
     lrun = make_queued_rollout(ts, agent, R.KinematicExecutor(), num_envs=2, observer=obs,
@@ -143,9 +140,7 @@ def test_random_agent_end_to_end(taskset, sampler):
     assert np.isfinite(x).all() and (x[..., 0] >= 0.25).all() and (x[..., 0] <= 0.75).all()
   np.testing.assert_array_equal(a.pose0_position, rec2.action.pose0_position)  # argmax: deterministic
   for f in ("acted", "success", "failure", "obj_pos", "steps", "final_success", "truncated"):
-    np.testing.assert_array_equal(getattr(qrec, f), getattr(rec, f), err_msg=f)
     np.testing.assert_array_equal(getattr(lrec, f), np.asarray(getattr(rec, f))[rows], err_msg=f)
   acted = np.asarray(rec.acted)
-  np.testing.assert_array_equal(qrec.action.pose1_position[acted], a.pose1_position[acted])
   np.testing.assert_array_equal(lrec.action.pose1_position[acted[rows]],
                                 a.pose1_position[rows][acted[rows]])

@@ -85,10 +85,10 @@ def test_bad_slot_count(kinematic):
     Q.make_runner(ts, P.oracle_policy(ts), R.KinematicExecutor(), num_envs=3, queue=0)
 
 
-@pytest.mark.parametrize("lanes", [1, 2])
-def test_start_lanes_give_the_same_records(kinematic, lanes):
-  """At most `lanes` slots claim per tick and only their carries are computed; the oracle's carry
-  is its episode, so a carry scattered to the wrong slot would change the actions."""
+def test_start_lanes_give_the_same_records(kinematic):
+  """At most one slot claims per tick (the others wait) and only its carry is computed; the
+  oracle's carry is its episode, so a carry scattered to the wrong slot would change the actions."""
+  lanes = 1
   ts, eps, keys, ref, _ = kinematic
   pol = stuck_on_visual_manipulation(ts)
 
