@@ -71,8 +71,8 @@ stage_train() {
 
 stage_gen() {
   python3 -m benchmarks.gen --num-envs "${GEN_ENVS:-512,4096,16384}" $(qopt "${GEN_QUEUE:-}") \
-    --max-seconds "${GEN_SECONDS:-240}" \
-    --json "$ART/gen.json"
+    --max-seconds "${GEN_SECONDS:-240}" ${GEN_ARGS:-} \
+    --json "$ART/gen${GEN_TAG:-}.json"
 }
 stage_oracles() {
   python3 -m benchmarks.oracles --seeds "${ORACLE_SEEDS:-1000}" --num-envs "${ORACLE_ENVS:-4096}" \

@@ -165,7 +165,11 @@ def run_group(level, names, *, seeds, num_envs, executor, world, log=print, queu
                   steps_hist={int(k): int(v) for k, v in zip(*np.unique(st, return_counts=True))},
                   objects_mean=float(a.sum(1).mean()), objects_min=int(a.sum(1).min()),
                   objects_max=int(a.sum(1).max()),
-                  shapes=_hist(types), textures=_hist(tex))
+                  shapes=_hist(types), textures=_hist(tex),
+                  # the episodes that did not succeed, to replay them elsewhere (first 100):
+                  # attempt index of episode_key(task, level, attempt, ORACLE_SEED), steps, failed
+                  missed=[[int(attempts[i]), int(steps[i]), bool(fail[i])]
+                          for i in np.flatnonzero(sel & ~succ)[:100]])
   n_batches = -(-n // cap)
   info = dict(level=level, tasks=names, episodes=n, sample_s=t_sample, first_batch_s=t_compile,
               steady_s=t_run, batches=n_batches, wall_s=time.time() - t0,
