@@ -139,7 +139,9 @@ def bench_size(n, *, tasks, partition, backend, executor, store_rgb, budget_s, b
       results.append("gen", "oracle_only_batch_s", oracle_s, "s", backend=b, num_envs=n,
                      config=cfg_row)
     for k in ("source_rollout_s", "source_render_s", "source_host_s", "write_busy_s",
-              "write_wait_s"):
+              "write_wait_s", "source_rollout_sample_s", "source_rollout_fetch_s",
+              "source_render_prep_s", "source_render_device_s", "source_render_fetch_s",
+              "source_render_copy_s"):
       if k in prof:
         results.append("gen", f"profile_{k}", prof[k], "s", backend=b, num_envs=n, config=cfg_row)
   print(f"[gen n={n} queue={getattr(src, 'queue', 1)}] {eps:.2f} successful ep/s ({run['committed_episodes']} committed in "

@@ -68,6 +68,7 @@ class WarpItems:
     self.r = WarpRenderer(world, num_envs, cfg.height, cfg.width)
     self._fns = {}
     self.last_render_s = 0.0
+    self.last_parts = {}
 
   def close(self):
     pass
@@ -112,11 +113,16 @@ class WarpItems:
     vw = dict(bbox=np.zeros((M, V, S, 4), np.int16), crop=np.zeros((M, V, S, C, C, 3), np.uint8),
               mask=np.zeros((M, V, S), bool), index=np.full((M, V, S), -1, np.int8))
     # "obs" and "scene" draw the same way; "object" hides plane and table
+    # Items whose RGB is kept go first in their group, so that the chunks after them need no RGB
+    # fetched from the device (a 4096-item chunk's RGB is 0.8 GB).
     groups = {"obs": [i for i, it in enumerate(items) if it[2] != "object"],
               "object": [i for i, it in enumerate(items) if it[2] == "object"]}
+    groups = {m: sorted(sel, key=lambda i: row[i] < 0) for m, sel in groups.items()}
     nq = self.world.m.nq
+    parts = dict(prep=0.0, device=0.0, fetch=0.0, copy=0.0)
     for mode, sel in groups.items():
       for s in range(0, len(sel), self.n):
+        t = time.perf_counter()
         chunk = sel[s:s + self.n]
         pad = chunk + [chunk[-1]] * (self.n - len(chunk))
         lays = jax.tree.map(lambda *x: np.stack(x), *[items[i][0] for i in pad])
@@ -124,14 +130,22 @@ class WarpItems:
                          for i in pad]).astype(np.float32)
         at_layout = np.asarray([items[i][1] is None for i in pad])
         ids = np.stack([np.asarray(items[i][3], np.int32) for i in pad])
-        out = jax.device_get(self._fn(mode)(lays, qpos, at_layout, ids))
+        t1 = time.perf_counter()
+        dev = jax.block_until_ready(self._fn(mode)(lays, qpos, at_layout, ids))
+        t2 = time.perf_counter()
+        rows = [(j, row[i]) for j, i in enumerate(chunk) if row[i] >= 0]
+        out = jax.device_get({k: v for k, v in dev.items() if k != "rgb" or rows})
+        t3 = time.perf_counter()
         m = len(chunk)
         ch = np.asarray(chunk)
         seg[ch] = out["seg"][:m]
         for k in vw:
           vw[k][ch] = out[k][:m]
-        rows = [(j, row[i]) for j, i in enumerate(chunk) if row[i] >= 0]
         if rows:
           rgb[[r for _, r in rows]] = out["rgb"][[j for j, _ in rows]]
+        t4 = time.perf_counter()
+        for k, dt in zip(parts, (t1 - t, t2 - t1, t3 - t2, t4 - t3)):
+          parts[k] += dt
+    self.last_parts = parts  # seconds of the last call: host prep, device, fetch, host copies
     self.last_render_s = time.perf_counter() - t0
     return dict(seg=seg, rgb=rgb, rgb_row=row, **vw)

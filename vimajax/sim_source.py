@@ -221,19 +221,25 @@ class SimSource(schema.EpisodeSource):
     padded = requests + [requests[-1]] * (self.capacity - n)
     keys = jnp.asarray(request_keys([(r.task, r.attempt, r.seed) for r in padded], level))
     tids = jnp.asarray([ts.task_id(r.task) for r in padded], jnp.int32)
-    eps = sampler(keys, tids)
+    eps = jax.block_until_ready(sampler(keys, tids))
+    t_sampled = time.perf_counter()
     rkeys = jax.vmap(lambda k: jax.random.fold_in(k, 0x5EED))(keys)
-    rec = roll(eps, None, rkeys, n)
+    rec = jax.block_until_ready(roll(eps, None, rkeys, n))
+    t_rolled = time.perf_counter()
     qpos = qpos_fn(eps.layout, rec.obj_pos, rec.obj_quat)  # [B, T + 1, nq]
     host = lambda t: jax.tree.map(np.asarray, jax.device_get(t))
     eps, rec, qpos = host(eps), host(rec), np.asarray(qpos)
     t1 = time.perf_counter()
-    self.timings["rollout"] += t1 - t0
+    self.timings["rollout"] += t1 - t0  # sampling + rollout + fetch; the parts:
+    self.timings["rollout_sample"] += t_sampled - t0
+    self.timings["rollout_fetch"] += t1 - t_rolled
     per = [self._plan_one(ts, jax.tree.map(lambda x: x[b], eps), jax.tree.map(lambda x: x[b], rec))
            for b in range(n)]
     t2 = time.perf_counter()
     out = self._assemble(per, eps, qpos)
     self.timings["render"] += self.renderer.last_render_s
+    for k, v in getattr(self.renderer, "last_parts", {}).items():
+      self.timings[f"render_{k}"] += v
     self.timings["host"] += (t2 - t1) + (time.perf_counter() - t2 - self.renderer.last_render_s)
     self.timings["batches"] += 1
     return out
