@@ -27,6 +27,7 @@ import json
 import math
 import platform
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -233,13 +234,15 @@ class _Committer:
     self.workers = workers or max(1, min(16, (os.cpu_count() or 2) - 1))
     self.pool = concurrent.futures.ThreadPoolExecutor(self.workers, thread_name_prefix="commit")
     self.pending = collections.deque()
+    self.buffers = threading.local()  # per writer thread: the arrays of its last shard
     self.busy_s = 0.0  # summed worker time packing + writing
     self.wait_s = 0.0  # time the generator waited for the writers
 
   def _write(self, s, refs):
     t0 = time.perf_counter()
-    eps = [store.pack_episode(raw, b, req, k, self.cfg) for raw, b, req, k in refs]
-    arrays = {name: np.stack([e[name] for e in eps]) for name in eps[0]}
+    # each thread refills its last shard's arrays: no fresh ~4 MB per episode to page-fault
+    arrays = store.pack_shard(refs, self.cfg, out=getattr(self.buffers, "arrays", None))
+    self.buffers.arrays = arrays
     entry = store.write_shard(self.root, s, arrays)
     return entry, time.perf_counter() - t0
 

@@ -14,20 +14,21 @@ an interrupted run and is removed on resume. No pickle anywhere.
 """
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import fcntl
+import functools
 import hashlib
 import json
 import os
 import re
 import shutil
+import tempfile
 from pathlib import Path
 
+import google_crc32c
 import numpy as np
 import zarr
-from zarr.codecs import BloscCodec
-from zarr.core.sync import sync
+from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec, ShardingCodec, ShardingCodecIndexLocation
 
 from vimajax.data import objects, schema
 from vimajax.layout import SEG_FIRST_OBJECT
@@ -75,65 +76,96 @@ def split_prompt(prompt: str, asset_names: list[str]) -> list[tuple[int, int, in
   return pieces
 
 
-def pack_episode(raw: dict, b: int, req: schema.EpisodeRequest, success_index: int,
-                 cfg: schema.DataConfig) -> dict[str, np.ndarray]:
-  """Episode `b` of a source batch -> every stored field (derived ones computed here)."""
-  specs = schema.field_specs(cfg)
-  missing = [k for k in schema.SOURCE_FIELDS if k in specs and k not in raw]
-  if missing:
-    raise schema.SchemaError(f"episode source output lacks {missing}")
-  ep = {k: np.asarray(raw[k][b]) for k in schema.SOURCE_FIELDS if k in specs}
-  seed, tid, pid, attempt = req.key_ints()
-  ep.update(task_id=tid, partition_id=pid, seed=seed, attempt=attempt, success_index=success_index)
-  n_steps = int(ep["num_steps"])
-  if not 1 <= n_steps <= cfg.t_max:
-    raise schema.SchemaError(f"num_steps={n_steps} outside [1, t_max={cfg.t_max}]")
-  # prompt and its layout
-  data = raw["prompt"][b].encode("utf-8")
+_ASSET_VIEW_KEYS = ("asset_bbox", "asset_crop", "asset_obj_mask", "asset_obj_index")
+_FRAME_VIEW_KEYS = ("obj_bbox", "obj_crop", "obj_mask", "obj_index")
+_VIEW_PARTS = ("bbox", "crop", "mask", "index")  # objects.object_views keys, in the order above
+
+
+def _prompt_fields(prompt: str, asset_name: np.ndarray, cfg: schema.DataConfig) -> dict:
+  """The prompt string and its asset slots -> prompt_bytes/len, the piece table, num_assets."""
+  data = prompt.encode("utf-8")
   if len(data) > cfg.max_prompt_bytes:
     raise schema.SchemaError(f"prompt of {len(data)} bytes > max_prompt_bytes={cfg.max_prompt_bytes}")
-  ep["prompt_bytes"] = np.frombuffer(data.ljust(cfg.max_prompt_bytes, b"\0"), np.uint8)
-  ep["prompt_len"] = len(data)
-  names_idx = [int(i) for i in ep["asset_name"] if i >= 0]
-  if (ep["asset_name"][len(names_idx):] != -1).any() or len(set(names_idx)) != len(names_idx):
-    raise schema.SchemaError(f"asset_name must list distinct placeholders first, then -1: {ep['asset_name']}")
+  names_idx = [int(i) for i in asset_name if i >= 0]
+  if (asset_name[len(names_idx):] != -1).any() or len(set(names_idx)) != len(names_idx):
+    raise schema.SchemaError(f"asset_name must list distinct placeholders first, then -1: {asset_name}")
   names = [schema.PLACEHOLDER_NAMES[i] for i in names_idx]
-  pieces = split_prompt(raw["prompt"][b], names)
+  pieces = split_prompt(prompt, names)
   if len(pieces) > cfg.max_pieces:
     raise schema.SchemaError(f"{len(pieces)} prompt pieces > max_pieces={cfg.max_pieces}")
   arr = np.full((cfg.max_pieces, 4), -1, np.int64)
   arr[:len(pieces)] = pieces
-  ep["piece_kind"], ep["piece_start"], ep["piece_end"], ep["piece_asset"] = arr.T
-  ep["num_pieces"], ep["num_assets"] = len(pieces), len(names)
+  out = {"prompt_bytes": np.frombuffer(data.ljust(cfg.max_prompt_bytes, b"\0"), np.uint8),
+         "prompt_len": len(data), "num_pieces": len(pieces), "num_assets": len(names)}
+  out["piece_kind"], out["piece_start"], out["piece_end"], out["piece_asset"] = arr.T
+  return out
+
+
+def _host_asset_views(raw: dict, b: int, n_used: int, cfg: schema.DataConfig) -> dict:
+  """Object views of the used asset slots, computed on the host (padding slots stay empty)."""
+  specs = schema.field_specs(cfg)
+  views = [objects.object_views(raw["asset_rgb"][b][a], raw["asset_seg"][b][a],
+                                raw["asset_obj_ids"][b][a], cfg.max_objects, cfg.crop)
+           for a in range(n_used)]
+  out = {}
+  for key, name in zip(_VIEW_PARTS, _ASSET_VIEW_KEYS):
+    spec = specs[name]
+    full = np.full(spec.shape, -1 if key == "index" else 0, spec.dtype)
+    if views:
+      full[:n_used] = np.stack([v[key] for v in views])
+    out[name] = full
+  return out
+
+
+def _host_frame_views(raw: dict, b: int, frames: int, active: np.ndarray,
+                      cfg: schema.DataConfig) -> dict:
+  """Object views of frames 0..frames-1, computed on the host; later frames padded."""
+  ids = np.where(active, SEG_FIRST_OBJECT + np.arange(active.shape[0]), -1)
+  view = objects.object_views(raw["rgb"][b][:frames], raw["seg"][b][:frames], ids,
+                              cfg.max_objects, cfg.crop)
+  out = {}
+  for key, name in zip(_VIEW_PARTS, _FRAME_VIEW_KEYS):
+    full = np.full((cfg.t_max + 1,) + view[key].shape[1:], -1 if key == "index" else 0,
+                   view[key].dtype)
+    full[:frames] = view[key]
+    out[name] = full
+  return out
+
+
+def _check_num_steps(n_steps: int, cfg: schema.DataConfig) -> None:
+  if not 1 <= n_steps <= cfg.t_max:
+    raise schema.SchemaError(f"num_steps={n_steps} outside [1, t_max={cfg.t_max}]")
+
+
+def _check_source_fields(raw: dict, specs: dict) -> None:
+  missing = [k for k in schema.SOURCE_FIELDS if k in specs and k not in raw]
+  if missing:
+    raise schema.SchemaError(f"episode source output lacks {missing}")
+
+
+def pack_episode(raw: dict, b: int, req: schema.EpisodeRequest, success_index: int,
+                 cfg: schema.DataConfig) -> dict[str, np.ndarray]:
+  """Episode `b` of a source batch -> every stored field (derived ones computed here).
+
+  The one-episode reference of `pack_shard` (which the writer uses)."""
+  specs = schema.field_specs(cfg)
+  _check_source_fields(raw, specs)
+  ep = {k: np.asarray(raw[k][b]) for k in schema.SOURCE_FIELDS if k in specs}
+  seed, tid, pid, attempt = req.key_ints()
+  ep.update(task_id=tid, partition_id=pid, seed=seed, attempt=attempt, success_index=success_index)
+  n_steps = int(ep["num_steps"])
+  _check_num_steps(n_steps, cfg)
+  ep.update(_prompt_fields(raw["prompt"][b], ep["asset_name"], cfg))
   # object-centric views of the assets and of every frame, unless the source computed them
-  asset_keys = ("asset_bbox", "asset_crop", "asset_obj_mask", "asset_obj_index")
-  if all(k in raw for k in asset_keys):
-    ep.update({k: np.asarray(raw[k][b]) for k in asset_keys})
+  if all(k in raw for k in _ASSET_VIEW_KEYS):
+    ep.update({k: np.asarray(raw[k][b]) for k in _ASSET_VIEW_KEYS})
   else:
-    n_used = len(names)
-    views = [objects.object_views(raw["asset_rgb"][b][a], raw["asset_seg"][b][a],
-                                  raw["asset_obj_ids"][b][a], cfg.max_objects, cfg.crop)
-             for a in range(n_used)]  # padding slots stay empty
-    for key, name in zip(("bbox", "crop", "mask", "index"), asset_keys):
-      spec = specs[name]
-      full = np.full(spec.shape, -1 if key == "index" else 0, spec.dtype)
-      if views:
-        full[:n_used] = np.stack([v[key] for v in views])
-      ep[name] = full
+    ep.update(_host_asset_views(raw, b, ep["num_assets"], cfg))
   active = np.asarray(raw["obj_active"][b])
-  frames = n_steps + 1
-  obs_keys = ("obj_bbox", "obj_crop", "obj_mask", "obj_index")
-  if all(k in raw for k in obs_keys):
-    ep.update({k: np.asarray(raw[k][b]) for k in obs_keys})
+  if all(k in raw for k in _FRAME_VIEW_KEYS):
+    ep.update({k: np.asarray(raw[k][b]) for k in _FRAME_VIEW_KEYS})
   else:
-    ids = np.where(active, SEG_FIRST_OBJECT + np.arange(active.shape[0]), -1)
-    view = objects.object_views(raw["rgb"][b][:frames], raw["seg"][b][:frames], ids,
-                                cfg.max_objects, cfg.crop)
-    for key, name in zip(("bbox", "crop", "mask", "index"), obs_keys):
-      full = np.full((cfg.t_max + 1,) + view[key].shape[1:], -1 if key == "index" else 0,
-                     view[key].dtype)
-      full[:frames] = view[key]
-      ep[name] = full
+    ep.update(_host_frame_views(raw, b, n_steps + 1, active, cfg))
   ep["action_bins"] = schema.discretize_actions({k: ep[k] for k in schema.ACTION_KEYS})
   ep["action_bins"][n_steps:] = 0
   ep["n_objects"] = int(active.sum())
@@ -144,6 +176,94 @@ def pack_episode(raw: dict, b: int, req: schema.EpisodeRequest, success_index: i
       raise schema.SchemaError(f"field {name}: shape {v.shape} != schema {spec.shape}")
     out[name] = v.astype(spec.dtype, copy=False)
   return out
+
+
+def _compact_rows(name: str, field, dtype: np.dtype):
+  """(name, rows, index, fill) of a compact source field (vimajax.sim_source.PerEpisode: episode b
+  is rows[index[b]] padded with fill); None: copy field[b] (a plain array, or rows of another
+  dtype or row shape)."""
+  rows, index = getattr(field, "rows", None), getattr(field, "index", None)
+  if rows is None or index is None:
+    return None
+  if rows.dtype != dtype or tuple(rows.shape[1:]) != tuple(field.shape[2:]):
+    return None  # copied through field[b], which casts
+  return name, rows, index, field.fill
+
+
+def _fill_row(dst: np.ndarray, compact, b: int) -> None:
+  """dst[...] = episode b of a compact field, without a temporary."""
+  name, rows, index, fill = compact
+  idx = index[b]
+  n = len(idx)
+  if n:
+    if n > len(dst) or min(idx) < 0 or max(idx) >= len(rows):
+      raise schema.SchemaError(f"field {name}: episode rows {list(idx)} out of range for "
+                               f"{len(rows)} rows and {len(dst)} slots")
+    np.take(rows, idx, axis=0, out=dst[:n], mode="clip")  # in range: checked above
+  dst[n:] = fill
+
+
+def _field_shape(x) -> tuple:
+  return tuple(x.shape) if hasattr(x, "shape") else np.shape(x)
+
+
+def _reusable(out, specs: dict, n: int) -> bool:
+  return isinstance(out, dict) and out.keys() == specs.keys() and all(
+      out[k].shape == (n,) + s.shape and out[k].dtype == np.dtype(s.dtype) and out[k].flags.c_contiguous
+      for k, s in specs.items())
+
+
+def pack_shard(refs: list, cfg: schema.DataConfig, out: dict | None = None) -> dict[str, np.ndarray]:
+  """Episodes refs = [(raw, b, req, success_index), ...] (raw: a source batch; refs may mix
+  batches) -> every stored field with a leading episode axis: exactly np.stack of pack_episode
+  over refs, filled in place (one copy per field and episode, no per-episode arrays).
+
+  out: the result of an earlier call (same cfg and len(refs)) to overwrite, which saves
+  allocating and page-faulting ~4 MB per episode; anything else is ignored. Raises the
+  SchemaErrors of pack_episode."""
+  specs = schema.field_specs(cfg)
+  n = len(refs)
+  if n == 0:
+    raise schema.SchemaError("a shard needs at least one episode")
+  arrays = out if _reusable(out, specs, n) else {
+      k: np.empty((n,) + s.shape, s.dtype) for k, s in specs.items()}
+  copied = [k for k in schema.SOURCE_FIELDS if k in specs]
+  seen = {}  # id(raw) -> ({field: _compact_rows}, asset views in raw, frame views in raw)
+  n_steps = np.empty(n, np.int64)
+  for i, (raw, b, req, success_index) in enumerate(refs):
+    if id(raw) not in seen:
+      _check_source_fields(raw, specs)
+      has_assets = all(k in raw for k in _ASSET_VIEW_KEYS)
+      has_frames = all(k in raw for k in _FRAME_VIEW_KEYS)
+      used = copied + list(_ASSET_VIEW_KEYS) * has_assets + list(_FRAME_VIEW_KEYS) * has_frames
+      for k in used:
+        if _field_shape(raw[k])[1:] != specs[k].shape:
+          raise schema.SchemaError(f"field {k}: shape {_field_shape(raw[k])[1:]} != schema {specs[k].shape}")
+      compact = {k: _compact_rows(k, raw[k], np.dtype(specs[k].dtype)) for k in used}
+      seen[id(raw)] = (compact, has_assets, has_frames)
+    compact, has_assets, has_frames = seen[id(raw)]
+    n_steps[i] = int(raw["num_steps"][b])
+    _check_num_steps(int(n_steps[i]), cfg)
+    row = _prompt_fields(raw["prompt"][b], np.asarray(raw["asset_name"][b]), cfg)
+    row["seed"], row["task_id"], row["partition_id"], row["attempt"] = req.key_ints()
+    row["success_index"] = success_index
+    active = np.asarray(raw["obj_active"][b])
+    row["n_objects"] = int(active.sum())
+    if not has_assets:
+      row.update(_host_asset_views(raw, b, row["num_assets"], cfg))
+    if not has_frames:
+      row.update(_host_frame_views(raw, b, int(n_steps[i]) + 1, active, cfg))
+    for k, v in row.items():
+      arrays[k][i] = v
+    for k, c in compact.items():
+      if c is None:
+        arrays[k][i] = raw[k][b]
+      else:
+        _fill_row(arrays[k][i], c, b)
+  bins = schema.discretize_actions({k: arrays[k] for k in schema.ACTION_KEYS})
+  bins[np.arange(cfg.t_max)[None, :] >= n_steps[:, None]] = 0
+  arrays["action_bins"][...] = bins
+  return arrays
 
 
 # ----------------------------------------------------------------------------- shards
@@ -166,44 +286,107 @@ def _compressor(dtype: np.dtype) -> BloscCodec:
   return BloscCodec(cname="zstd", clevel=1, shuffle=shuffle)
 
 
+def _array_kwargs(shape: tuple, dtype: np.dtype) -> dict:
+  """zarr create_array chunking of a field with leading episode axis."""
+  n = shape[0]
+  per_episode = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize // max(n, 1)
+  if per_episode >= _BIG_FIELD_BYTES:
+    return dict(chunks=(1,) + tuple(shape[1:]), shards=tuple(shape))
+  return dict(chunks=tuple(shape))
+
+
+@functools.lru_cache(maxsize=8)
+def _shard_layout(fields: tuple) -> tuple[dict[str, bytes], dict[str, tuple]]:
+  """fields = ((name, shape, dtype str), ...) -> (every zarr.json of such a shard, relative path ->
+  bytes, as zarr writes them) and per field (chunk file path, numcodecs Blosc, sharded).
+
+  zarr itself creates the group once per layout; write_shard then writes the same metadata and
+  encodes the chunks with zarr's own Blosc configuration, without zarr's per-chunk async pipeline
+  (which cost more than the compression, and runs on zarr's one event-loop thread for all
+  writers). tests/test_store_pack.py checks the files are byte-identical to zarr's."""
+  tmp = Path(tempfile.mkdtemp(prefix="vimajax-layout-"))
+  try:
+    group = zarr.open_group(str(tmp), mode="w", zarr_format=3)
+    codecs = {}
+    for name, shape, dtype in fields:
+      # write_empty_chunks: every chunk is stored (zarr's default compares each chunk with the
+      # fill value, which cost ~8x the compression; an all-zero chunk compresses to a few bytes)
+      z = group.create_array(name, shape=shape, dtype=dtype, compressors=_compressor(dtype),
+                             config={"write_empty_chunks": True}, **_array_kwargs(shape, dtype))
+      chain = z.metadata.codecs
+      sharded = isinstance(chain[0], ShardingCodec)
+      if sharded:
+        sc = chain[0]
+        if (sc.index_location != ShardingCodecIndexLocation.end or len(sc.index_codecs) != 2
+            or not isinstance(sc.index_codecs[1], Crc32cCodec)):
+          raise DatasetError(f"unexpected zarr shard index codecs {sc.index_codecs}")
+        chain = sc.codecs
+      if len(chain) != 2 or not isinstance(chain[0], BytesCodec) or not isinstance(chain[1], BloscCodec):
+        raise DatasetError(f"unexpected zarr codec chain for {name}: {chain}")
+      codecs[name] = (z.metadata.encode_chunk_key((0,) * len(shape)), chain[1]._blosc_codec, sharded)
+    group.attrs["num_episodes"] = int(fields[0][1][0])
+    meta = {str(f.relative_to(tmp)): f.read_bytes() for f in tmp.rglob("zarr.json")}
+  finally:
+    shutil.rmtree(tmp, ignore_errors=True)
+  return meta, codecs
+
+
+def _encode_field(a: np.ndarray, codec, sharded: bool, h) -> list:
+  """Chunk file contents (a list of byte strings) of one field; feeds `h` the field's bytes in the
+  order of content_checksum (each chunk while it is in cache)."""
+  if not sharded:
+    flat = a.reshape(-1).view(np.uint8)
+    h.update(memoryview(flat))
+    return [codec.encode(flat)]
+  parts = []
+  for i in range(a.shape[0]):  # chunks along the episode axis: Morton order = index order
+    flat = a[i].reshape(-1).view(np.uint8)
+    parts.append(codec.encode(flat))
+    h.update(memoryview(flat))
+  lengths = np.array([len(x) for x in parts], np.uint64)
+  index = np.stack([np.cumsum(lengths) - lengths, lengths], -1).astype("<u8").tobytes()
+  return parts + [index, np.array([google_crc32c.value(index)], "<u4").tobytes()]
+
+
 def write_shard(root: Path, index: int, arrays: dict[str, np.ndarray]) -> dict:
-  """Write one shard atomically (temp dir + rename). Returns its manifest entry (sans state)."""
+  """Write one shard atomically (temp dir + rename). Returns its manifest entry (sans state).
+
+  The zarr v3 layout is zarr's own (see _shard_layout); the checksum is content_checksum(arrays),
+  computed while encoding."""
   name = shard_name(index)
   tmp = root / f".tmp-{name}"
   shutil.rmtree(tmp, ignore_errors=True)
-  group = zarr.open_group(str(tmp), mode="w", zarr_format=3)
-  n, made = None, []
+  n = None
   for field, a in arrays.items():
     n = a.shape[0] if n is None else n
     if a.shape[0] != n:
       raise schema.SchemaError(f"field {field} has {a.shape[0]} episodes, expected {n}")
-    per_episode = a.nbytes // max(n, 1)
-    if per_episode >= _BIG_FIELD_BYTES:
-      kw = dict(chunks=(1,) + a.shape[1:], shards=a.shape)
-    else:
-      kw = dict(chunks=a.shape)
-    # write_empty_chunks: zarr's default check of every chunk against the fill value cost ~8x the
-    # compression itself (1.5 s vs 0.2 s for a 107 MB rgb field, dev CPU); an all-zero chunk
-    # compresses to a few bytes anyway
-    made.append((group.create_array(field, shape=a.shape, dtype=a.dtype,
-                                    compressors=_compressor(a.dtype),
-                                    config={"write_empty_chunks": True}, **kw), a))
-
-  async def write_all():  # all arrays concurrently: zarr's per-call overhead dominates otherwise
-    await asyncio.gather(*[z._async_array.setitem(slice(None), a) for z, a in made])
-  sync(write_all())
-  group.attrs["num_episodes"] = int(n)
+  meta, codecs = _shard_layout(tuple((k, a.shape, a.dtype.str) for k, a in arrays.items()))
+  files = dict(meta)
+  h = hashlib.sha256()
+  for field in sorted(arrays):
+    a = np.ascontiguousarray(arrays[field])
+    if a.dtype.byteorder == ">":
+      raise schema.SchemaError(f"field {field}: big-endian {a.dtype} (the chunks are stored little-endian)")
+    h.update(f"{field}|{a.dtype.str}|{a.shape}|".encode())
+    key, codec, sharded = codecs[field]
+    files[f"{field}/{key}"] = _encode_field(a, codec, sharded, h)
+  size = 0
+  for rel, data in files.items():
+    path = tmp / rel
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as f:
+      if isinstance(data, bytes):
+        data = [data]
+      for part in data:
+        f.write(part)
+        size += len(part)
   final = root / name
   if final.exists():
     shutil.rmtree(final)
   os.rename(tmp, final)
   _fsync_dir(root)
-  return {"name": name, "num_episodes": int(n), "checksum": content_checksum(arrays),
-          "bytes": _dir_bytes(final)}
-
-
-def _dir_bytes(path: Path) -> int:
-  return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+  return {"name": name, "num_episodes": int(n), "checksum": h.hexdigest(), "bytes": size}
 
 
 def _fsync_dir(path: Path) -> None:
