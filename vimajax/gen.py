@@ -255,12 +255,23 @@ class _Committer:
     m["counts"] = {t: v["kept"] for t, v in state.items()}
     m["failed"] = {t: v["failed"] for t, v in state.items()}
     m["num_episodes"] = sum(m["counts"].values())
-    store.write_json_atomic(self.root / store.MANIFEST, m)
+
+  def _record_ready(self, keep):
+    """Record the finished shards at the head of the queue, waiting for the oldest while more than
+    `keep` are pending, then rewrite the manifest once for all of them (its rewrite grows with the
+    shard count: ~30 ms at 340 shards of 13 tasks, dev CPU)."""
+    recorded = 0
+    try:
+      while self.pending and (len(self.pending) > keep or self.pending[0][0].done()):
+        self._record(*self.pending.popleft())
+        recorded += 1
+    finally:
+      if recorded:
+        store.write_json_atomic(self.root / store.MANIFEST, self.manifest)
 
   def submit(self, s, refs, counts, state):
     t0 = time.perf_counter()
-    while self.pending and (self.pending[0][0].done() or len(self.pending) >= 2 * self.workers):
-      self._record(*self.pending.popleft())  # bounds memory: at most 2 x workers shards in flight
+    self._record_ready(keep=2 * self.workers - 1)  # bounds memory: at most 2 x workers in flight
     self.wait_s += time.perf_counter() - t0
     self.pending.append((self.pool.submit(self._write, s, refs), counts, state))
 
@@ -268,7 +279,7 @@ class _Committer:
     t0 = time.perf_counter()
     try:
       while self.pending:
-        self._record(*self.pending.popleft())
+        self._record_ready(keep=len(self.pending) - 1)
     finally:
       for fut, _, _ in self.pending:
         fut.cancel()
