@@ -156,6 +156,14 @@ def test_more_distractors_config():
 
 
 # --------------------------------------------------------------------------- tiny protocol run
+@pytest.fixture(scope="module")
+def shared_runner():
+  """The oracle's rollout on `rollout_taskset()` (all 17 tasks, every level's step limits) at
+  num_envs 4, as `evaluate` builds it for test_tiny_oracle_protocol_run: compiled once here."""
+  return protocol.make_level_runner(protocol.rollout_taskset(), protocol.pol.oracle_policy,
+                                    num_envs=4, include_oracle_goals=True)
+
+
 def test_tiny_oracle_protocol_run(tmp_path):
   t0 = time.time()
   s = protocol.evaluate("L1", "oracle", episodes_per_task=4, num_envs=4, out=str(tmp_path),
@@ -176,20 +184,22 @@ def test_tiny_oracle_protocol_run(tmp_path):
   assert s["meta"]["levels"]["L1"]["include_oracle_goals"] and s["meta"]["shared_rollout"]
 
 
-def test_oracle_protocol_needs_oracle_goals_on_rearrange():
+def test_oracle_protocol_needs_oracle_goals_on_rearrange(shared_runner):
   """Tasks 04/05 with conflict distractors: the protocol drives the oracle with the oracle-only
   goals included (all succeed); with them skipped the conflict goal stays pending and the oracle
-  repeats it until the step limit (the H100 protocol run of 2026-12-14 scored 83% / 73%)."""
+  repeats it until the step limit (the H100 protocol run of 2026-12-14 scored 83% / 73%).
+  The included run goes through the shared 17-task program, as `evaluate` runs it (compiled once
+  for this module); num_envs 4 everywhere, so the level's sampler compiles once."""
   tasks = ["rearrange", "rearrange_then_restore"]
   factory = lambda ts: protocol.pol.oracle_policy(ts)
-  runs = {inc: protocol.run_level("L1", factory, episodes_per_task=8, num_envs=16, tasks=tasks,
-                                  executor="kinematic", include_oracle_goals=inc)[0]
-          for inc in (True, False)}
+  kw = dict(episodes_per_task=8, num_envs=4, tasks=tasks, executor="kinematic")
+  runs = {True: protocol.run_level("L1", factory, include_oracle_goals=True, runner=shared_runner,
+                                   **kw)[0],
+          False: protocol.run_level("L1", factory, include_oracle_goals=False, **kw)[0]}
   for name in tasks:
     assert runs[True][name]["success"] == 8, (name, runs[True][name])
   assert sum(runs[False][n]["success"] for n in tasks) < 16, runs[False]  # conflicts were sampled
-  queued, info = protocol.run_level("L1", factory, episodes_per_task=8, num_envs=4, tasks=tasks,
-                                    executor="kinematic", include_oracle_goals=True, queue=3)
+  queued, info = protocol.run_level("L1", factory, include_oracle_goals=True, queue=3, **kw)
   assert queued == runs[True] and info["queue"] == 3  # the episode queue: the same episodes
 
 
@@ -206,7 +216,7 @@ def test_load_checkpoint_roundtrip(tmp_path):
     protocol.load_checkpoint(tmp_path / "nothing")
 
 
-def test_levels_share_one_rollout_program():
+def test_levels_share_one_rollout_program(shared_runner):
   """rollout_taskset: all 17 tasks with every level's step limits, so one compiled rollout serves
   L1-L4; cells through it equal the per-level program's (step keys do not depend on max_steps)."""
   rts = protocol.rollout_taskset()
@@ -216,9 +226,8 @@ def test_levels_share_one_rollout_program():
     ts, _ = protocol.level_taskset(lv)
     np.testing.assert_array_equal(rts.limits[rts.branch_of[ts.task_ids]], ts.limits)
   factory = protocol.pol.oracle_policy
-  shared = protocol.make_level_runner(rts, factory, num_envs=4, include_oracle_goals=True)
   for level, tasks in (("L1", ["rotate", "follow_order"]), ("L4", ["same_texture"])):
     kw = dict(episodes_per_task=3, num_envs=4, tasks=tasks, executor="kinematic",
               include_oracle_goals=True)
     own = protocol.run_level(level, factory, **kw)[0]
-    assert protocol.run_level(level, factory, runner=shared, **kw)[0] == own, level
+    assert protocol.run_level(level, factory, runner=shared_runner, **kw)[0] == own, level

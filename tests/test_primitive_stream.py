@@ -1,6 +1,12 @@
 """Continuous batching (`vimajax.primitive_stream.stream_run`) against lockstep batches
-(`primitives.batch_run`): T = 6 pick-place trials through N = 2 MJX-Warp slots (CPU) give the same
+(`primitives.batch_run`): T = 6 pick-place trials through N = 3 MJX-Warp slots (CPU) give the same
 outcomes, every trial is written once (a NaN action fails alone), bad input names the choices.
+
+One compiled stream serves the default tests (a stream compiles in ~25 s here): rare refills
+(every 50 steps, or once no slot is busy) through LANES = 2 < N lanes, so a refill with more ended
+slots than lanes leaves one waiting, one with fewer drops its unused lane (see TRIALS), and the
+lanes reset fewer envs than MJX-Warp's worlds (the GPU case: 656 lanes of 4096 slots). The default
+schedule (refill every 8 steps, lanes = N) is the slow test.
 """
 import jax
 import jax.numpy as jnp
@@ -13,18 +19,23 @@ from vimajax import world as W
 from vimajax.assets import encyclopedia as E
 from vimajax.primitive_stream import stream_run
 
-NUM_SLOTS, N = 3, 2
-NAN_TRIAL = 3  # taken by a refill, mid-stream
+NUM_SLOTS, N = 3, 3
+NAN_TRIAL = 5  # taken by a refill, mid-stream
+LANES, REFILL_EVERY = 2, 50  # the default tests' stream: rare refills through fewer lanes than N
 
 # (object, spawn xy, spawn yaw, place xy, tool yaw at pick, tool yaw at place): different types
 # and turns, so the slots end at different steps and trials move between them.
+# Steps (measured): 149, 142, 143, 162, 164, 0. The first three slots all end in steps 101-149:
+# the refill then has 3 ended slots for 2 lanes (one waits, `LANES`), and the next (step 150) has
+# 1 ended slot for 2 lanes (the unused lane is dropped). test_stream_matches_lockstep_batches
+# checks these conditions on the steps.
 TRIALS = [
     ("block", (0.5, -0.2), 0.3, (0.4, 0.25), 0.3, 1.2),
     ("letter A", (0.62, 0.15), 0.0, (0.35, -0.3), 0.0, -2.8),
-    ("small block", (0.45, 0.3), 0.0, (0.7, -0.35), 1.0, -1.0),
-    ("block", (0.55, 0.0), 0.0, (0.4, 0.2), 0.0, 0.0),  # NaN action (NAN_TRIAL)
-    ("shorter block", (0.35, 0.0), -0.5, (0.65, -0.1), 0.0, 2.5),
     ("heart", (0.55, 0.05), 0.7, (0.45, -0.15), 0.0, 1.5),
+    ("small block", (0.45, 0.3), 0.0, (0.7, -0.35), 1.0, -1.0),
+    ("shorter block", (0.35, 0.0), -0.5, (0.65, -0.1), 0.0, 2.5),
+    ("block", (0.55, 0.0), 0.0, (0.4, 0.2), 0.0, 0.0),  # NaN action (NAN_TRIAL)
 ]
 T = len(TRIALS)
 
@@ -77,11 +88,16 @@ def lockstep(world):
   return jax.device_get(jax.tree.map(lambda *x: jnp.concatenate(x), *outs))
 
 
+def _stream(world, **schedule):
+  lay, act = _inputs()
+  (pos, quat), info = jax.jit(lambda l, a: stream_run(world, l, a, "pick_place", **schedule))(
+      lay, act)
+  return jax.device_get((pos, quat, info))
+
+
 @pytest.fixture(scope="module")
 def stream(world):
-  lay, act = _inputs()
-  (pos, quat), info = jax.jit(lambda l, a: stream_run(world, l, a, "pick_place"))(lay, act)
-  return jax.device_get((pos, quat, info))
+  return _stream(world, refill_every=REFILL_EVERY, lanes=LANES)
 
 
 def _yaw(q):
@@ -105,12 +121,19 @@ def _assert_same(got, want):
 
 
 def test_stream_matches_lockstep_batches(stream, lockstep):
+  """Rare refills through LANES < N lanes: trials still match the lockstep batches."""
   _assert_same(stream, lockstep)
   info = stream[2]
   ok = np.arange(T) != NAN_TRIAL
   assert np.all(info.grasped[ok]) and not np.any(info.failed[ok])  # real pick-places
-  # They end at different steps: a slot takes its next trial while the other is still busy.
+  # They end at different steps: a slot takes its next trial while the others are still busy.
   assert len(set(info.steps[ok].tolist())) > 1
+  # The schedule of TRIALS' comment: the first N trials all end in the third refill period, so
+  # its refill sees N > LANES ended slots; the LANES trials it starts outlast a period, so the
+  # next refill sees 1 ended slot (the one that waited) for LANES lanes.
+  first = info.steps[:N]
+  assert 2 * REFILL_EVERY < first.min() and first.max() < 3 * REFILL_EVERY, first
+  assert info.steps[N:N + LANES].min() > REFILL_EVERY
 
 
 def test_every_trial_written_once_and_nan_action_fails_alone(stream):
@@ -131,19 +154,23 @@ def test_bad_input_names_the_choices(world):
   few = lambda x: x[:1]
   with pytest.raises(ValueError, match="T >= N"):
     stream_run(world, jax.tree.map(few, lay), jax.tree.map(few, act))
-  with pytest.raises(ValueError, match="num_envs = 2"):
-    stream_run(world, lay, act, num_envs=3)
+  with pytest.raises(ValueError, match=f"num_envs = {N}"):
+    stream_run(world, lay, act, num_envs=N + 1)
   with pytest.raises(ValueError, match="leading axes must match"):
     stream_run(world, lay, jax.tree.map(few, act))
   with pytest.raises(ValueError, match="lanes"):
     stream_run(world, lay, act, lanes=0)
 
 
+def test_default_lanes():
+  """~3x the slots that end per refill period, at least 4, at most N."""
+  from vimajax.primitive_stream import default_lanes
+  assert default_lanes(N, 8) == N and default_lanes(16, 8) == 4 and default_lanes(4096, 8) == 656
+  assert LANES < N and LANES < default_lanes(N, REFILL_EVERY)  # the default tests' stream
+
+
+@pytest.mark.slow  # a second compiled stream (~25 s); the default tests run the same refill code
 def test_outcomes_do_not_depend_on_the_refill_schedule(world, lockstep):
-  """Rare refills through one lane: ended slots wait (several at a time), trials still match.
-  Also the only test of lanes < N (a vmapped reset of fewer envs than MJX-Warp's worlds), the
-  GPU case (656 lanes of 4096 slots); a second compiled stream, ~40 s here."""
-  lay, act = _inputs()
-  run = jax.jit(lambda l, a: stream_run(world, l, a, "pick_place", refill_every=50, lanes=1))
-  (pos, quat), info = run(lay, act)
-  _assert_same(jax.device_get((pos, quat, info)), lockstep)
+  """The default schedule (refill every 8 steps, lanes = default_lanes = N: every ended slot is
+  refilled at once) gives the same trials as the lockstep batches, as the rare-refill stream does."""
+  _assert_same(_stream(world), lockstep)

@@ -59,7 +59,11 @@ def test_kinematic_queue_equals_lockstep(kinematic):
   order = np.asarray(Q.claim_order(ts, eps.task_id, 9))  # the default: longest limit first
   assert np.asarray(ref.limit)[order].tolist() == sorted(np.asarray(ref.limit).tolist(), reverse=True)
   assert sorted(order.tolist()) == list(range(9))
-  for o in (None, np.arange(9)[::-1].astype(np.int32)):
+  # Explicit orders only, so this module compiles one program for `run` (order=None, the default
+  # computed in the loop, is run by test_start_lanes_give_the_same_records and
+  # test_lockstep_runner_stops_early_and_skips_padding here, and with padding rows and refills
+  # by tests/test_eval.py::test_oracle_protocol_needs_oracle_goals_on_rearrange).
+  for o in (order, np.arange(9)[::-1].astype(np.int32)):
     assert_same_records(run(eps, None, keys, 9, o), ref)
 
 
@@ -68,8 +72,10 @@ def test_padding_rows_stay_empty(kinematic):
   order = np.asarray([4, 0, 7, 2, 5, 1, 3, 6, 8], np.int32)
   q = run(eps, None, keys, 5, order)
   # the default order runs the first `count` rows and leaves the rest
-  assert_same_records(run(eps, None, keys, 4), jax.tree.map(lambda x: np.asarray(x)[:4], ref),
-                      rows=np.arange(4))
+  default = np.asarray(Q.claim_order(ts, eps.task_id, 4))
+  assert sorted(default[:4].tolist()) == [0, 1, 2, 3]
+  assert_same_records(run(eps, None, keys, 4, default),
+                      jax.tree.map(lambda x: np.asarray(x)[:4], ref), rows=np.arange(4))
   ran = order[:5]
   assert_same_records(q, jax.tree.map(lambda x: np.asarray(x)[ran], ref), rows=ran)
   idle = order[5:]
