@@ -46,6 +46,11 @@ class Box2:
   y_hi: jnp.ndarray
 
 
+def grow(box: Box2, margin) -> Box2:
+  """The rectangle grown by `margin` on every side."""
+  return Box2(box.x_lo - margin, box.x_hi + margin, box.y_lo - margin, box.y_hi + margin)
+
+
 def zone_12(x_c) -> Box2:
   """Goal zone of task 12: x in (x_c + 0.035, 0.56), y in (-0.135, 0.135)."""
   return Box2(x_c + 0.035, jnp.asarray(0.56, jnp.float32), jnp.float32(-0.135),
@@ -170,20 +175,33 @@ def phase_target_13(xy):
   return jnp.where(ph == 1, t1, jnp.where(ph == 2, t2, t3))
 
 
+# Candidate targets of the task 13 oracle per phase (index 0 is replaced by the router's target).
+# Phase 1: (x, y) offsets from (X_1, Y_LANE); phase 2: x, and y offset from Y_LANE (row 1: the
+# block's own |y|); phase 3: points in the rectangle. y is mirrored to the block's side.
+X_1 = (X_14 + 0.75) / 2
+_OFF_1 = ((0, 0), (0, .04), (0, .08), (0, .02), (.04, 0), (.04, .04), (-.03, .04), (0, .06),
+          (.04, .08), (-.03, .08), (.08, .04), (.08, 0))
+_X_2 = ((0.37, 0), (0.37, 0), (0.33, 0), (0.37, .04), (0.35, 0), (0.35, .02), (0.33, .04),
+        (0.39, 0), (0.39, .04), (0.31, 0), (0.35, .06), (0.37, .02))
+CANDIDATES_13 = (
+    np.array([[X_1 + dx, Y_LANE + dy] for dx, dy in _OFF_1], np.float32),
+    np.array([[x, Y_LANE + dy] for x, dy in _X_2], np.float32),
+    np.array([[0.39, 0.0], [0.39, -0.05], [0.36, 0.0], [0.42, 0.0], [0.35, 0.0], [0.43, 0.0],
+              [0.35, -0.05], [0.43, -0.05], [0.35, 0.04], [0.39, 0.04], [0.43, 0.04],
+              [0.39, -0.09]], np.float32))
+
+
 def phase_candidates_13(xy):
-  """Router targets plus alternatives that keep the phase logic (for `choose_push`):
-  phase 1 lanes further out, phase 2 straight along the block's own y or a wider lane, phase 3
-  points around the rectangle centre. Returns (targets [4, 2], priority = phase [], VIMA's [2])."""
+  """Router targets plus alternatives that keep the phase logic (for `choose_push`): phase 1
+  lanes further out and further along x, phase 2 straight along the block's own y or wider lanes
+  and other x, phase 3 points spread over the rectangle (`CANDIDATES_13`: 12 per phase, so that a
+  push ending clear of the other blocks exists). Returns (targets [12, 2], priority = phase [],
+  VIMA's [2])."""
   sgn = jnp.where(xy[1] < 0, -1.0, 1.0)
   ph = phase_13(xy)
-  x1 = (X_14 + 0.75) / 2
-  c1 = jnp.array([[x1, Y_LANE], [x1, Y_LANE + 0.04], [x1, Y_LANE + 0.08], [x1, Y_LANE + 0.02]])
-  ylane = jnp.maximum(jnp.abs(xy[1]), Y_DIV + 0.01)
-  c2 = jnp.array([[0.37, Y_LANE], [0.37, 0.0], [0.33, Y_LANE], [0.37, Y_LANE + 0.04]])
-  c2 = c2.at[1, 1].set(ylane)
-  c3 = jnp.array([[0.39, 0.0], [0.39, -0.05 * 1.0], [0.36, 0.0], [0.42, 0.0]])
-  c3 = c3.at[1, 1].set(-0.05 * sgn)
+  c1, c2, c3 = (jnp.asarray(c) for c in CANDIDATES_13)
+  c2 = c2.at[1, 1].set(jnp.maximum(jnp.abs(xy[1]), Y_DIV + 0.01))
   c = jnp.where(ph == 1, c1, jnp.where(ph == 2, c2, c3))
-  c = jnp.where(ph == 3, c, c * jnp.array([1.0, 1.0]) * jnp.stack([jnp.ones(4), sgn * jnp.ones(4)], -1))
+  c = c * jnp.stack([jnp.ones(c.shape[0]), sgn * jnp.ones(c.shape[0])], -1)
   vima = phase_target_13(xy)
   return c.at[0].set(vima), ph.astype(jnp.float32), vima

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from vimajax.tasks import base
-from vimajax.tasks.sweep_geometry import all_in_zone, any_in_box
+from vimajax.tasks.sweep_geometry import all_in_zone, any_in_box, grow
 from vimajax.tasks.sweep_push import kinematic_push, push_action, push_hits
 from vimajax.tasks.sweeps import SWEPT, line_box, zone_box
 
@@ -23,27 +23,29 @@ def first_pending_block(episode, state):
 
 
 def push_is_clean(episode, obj_pos, obj_quat, slot, target, pending_slots, num_sub: int = 4,
-                  clearance: float = 0.0):
+                  clearance: float = 0.0, margin: float = 0.0):
   """Whether pushing block `slot` to `target` keeps every rule, as the kinematic push model
   predicts: it carries no other pending swept block (`pending_slots` bool [S]; carried blocks
   would later enter the zone together), no swept block meets the line, no distractor reaches the
   zone and no other swept block ends entirely in the zone. With `clearance` > 0 the block must
   also end at least that far (centre to centre, xy) from every other movable object: the model
   does not push blocks with blocks, and in physics a block driven into one already placed shoves
-  it on (task 12 lost 1.8% of its episodes to a placed block shoved onto the line). bool []."""
+  it on (task 12 lost 1.8% of its episodes to a placed block shoved onto the line). With `margin`
+  > 0 the line and the zone (for distractors) are grown by that much in these tests. bool []."""
   movable = episode.layout.active & ~episode.layout.fixed
   hits = push_hits(obj_pos, movable, obj_pos[slot, :2], target)
   slots = jnp.arange(movable.shape[0])
   carries = jnp.any(hits & pending_slots & (slots != slot))
   traj = kinematic_push(obj_pos, movable, obj_pos[slot, :2], target, num_sub)  # [T, S, 3]
   act = episode.layout.active
-  line = line_box(episode)
+  line = grow(line_box(episode), margin)
   zone = zone_box(episode)
+  dis_zone = grow(zone, margin)
   q = jnp.broadcast_to(obj_quat, traj.shape[:2] + (4,))
   line_hit = jnp.any(any_in_box(traj[:, SWEPT], q[:, SWEPT], line) & act[SWEPT])
   final, qf = traj[-1], obj_quat
   dis = episode.distractor & act
-  dis_in = jnp.any(any_in_box(final, qf, zone) & dis)
+  dis_in = jnp.any(any_in_box(final, qf, dis_zone) & dis)
   was_in = all_in_zone(obj_pos[SWEPT], qf[SWEPT], zone)
   now_in = all_in_zone(final[SWEPT], qf[SWEPT], zone)
   extra = jnp.any(now_in & ~was_in & act[SWEPT] & (jnp.asarray(SWEPT) != slot))
@@ -53,14 +55,14 @@ def push_is_clean(episode, obj_pos, obj_quat, slot, target, pending_slots, num_s
 
 
 def choose_push(episode, state, obj_pos, obj_quat, candidates_fn, avoid_collateral: bool,
-                clearance: float = 0.0):
+                clearance: float = 0.0, margin: float = 0.0):
   """The block the oracle pushes and its push target.
 
   candidates_fn: block xy [2] -> (targets [K, 2], priority [], VIMA's push target [2]).
   Without `avoid_collateral` this is VIMA's oracle: the first pending goal's block to its target.
   With it (deviation), blocks are ranked by priority (higher first; e.g. the router's phase, so a
   block on its way is finished first) and then goal order, and the first (block, target) whose
-  push `push_is_clean` (with `clearance`) is taken; if none is clean, VIMA's choice. Returns
+  push `push_is_clean` (with `clearance`, `margin`) is taken; if none is clean, VIMA's choice. Returns
   (slot [], target [2]).
   """
   g = episode.goals
@@ -74,7 +76,7 @@ def choose_push(episode, state, obj_pos, obj_quat, candidates_fn, avoid_collater
     s = g.obj[i]
     targets, prio, _ = candidates_fn(obj_pos[s, :2])
     clean = jax.vmap(lambda t: push_is_clean(episode, obj_pos, obj_quat, s, t, pending_slots,
-                                             clearance=clearance))(targets)
+                                             clearance=clearance, margin=margin))(targets)
     return targets, prio, clean
 
   targets, prio, clean = jax.vmap(per_goal)(jnp.arange(g.obj.shape[0]))  # [G,K,2], [G], [G,K]
@@ -93,10 +95,11 @@ def to_action(start_xy, target_xy) -> base.Action:
   return base.clip_action(base.Action(*push_action(start_xy, target_xy)))
 
 
-def make_oracle(candidates, avoid_collateral: bool = True, clearance: float = 0.0):
+def make_oracle(candidates, avoid_collateral: bool = True, clearance: float = 0.0,
+                margin: float = 0.0):
   """A sweep task's oracle: candidates(episode) -> candidates_fn of `choose_push`."""
   def oracle(key, episode, state, obj_pos, obj_quat) -> base.Action:
     s, t = choose_push(episode, state, obj_pos, obj_quat, candidates(episode), avoid_collateral,
-                       clearance)
+                       clearance, margin)
     return to_action(obj_pos[s, :2], t)
   return oracle

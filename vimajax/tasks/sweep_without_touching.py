@@ -8,7 +8,15 @@ spread over U[0, 0.18).
 
 Oracle: the phase router of 7.13 on the block of the first pending goal -- in front of the line ->
 sideways to the lane (0.623, ±0.19375); beside the line -> toward the robot (0.37, ±0.19375);
-otherwise -> the rectangle centre (0.39, 0). Deviations as task 12 (`sweeps.SweepConfig`).
+otherwise -> the rectangle centre (0.39, 0) (`oracle_vima`). Deviations as task 12
+(`sweeps.SweepConfig`). The registry `oracle` also deviates: it takes the first pending block
+(higher phase first) with a clean push (`sweep_oracle.choose_push`) among 12 targets per phase
+(`sweep_geometry.CANDIDATES_13`): one where the block ends >= CLEARANCE (5 cm) from every other
+movable block and >= LINE_MARGIN (3 cm) from the line (distractors as far from the zone). VIMA's
+targets end every phase-3 block at (0.39, +-0.03) and every phase-2 block at one lane spot, so in
+physics a later push shoved a placed block on (CPU, MJX-Warp: 49 of 160 episodes, up to 5 cm;
+13 of 240 with these targets) or carried a parked one in. With VIMA's targets the H100 measured
+93.7% (63 failures, not observed: the CPU did not reproduce them, 240 of 240 succeeded).
 """
 from __future__ import annotations
 
@@ -46,7 +54,13 @@ def _candidates(episode):
   return sweeps.phase_candidates_13
 
 
-oracle = sweep_oracle.make_oracle(_candidates, True)  # deviation: a block with a clean push first
+# Deviation: a block with a clean push first, ending >= CLEARANCE from every other movable block
+# (`sweep_oracle.push_is_clean`; in physics a block driven into one already placed shoves it on,
+# and a block parked in the lane is carried in with the next) and with its sample points >=
+# LINE_MARGIN from the line (distractors as far from the zone), among 12 targets per phase.
+CLEARANCE = 0.05
+LINE_MARGIN = 0.03
+oracle = sweep_oracle.make_oracle(_candidates, True, CLEARANCE, LINE_MARGIN)
 oracle_vima = sweep_oracle.make_oracle(_candidates, False)  # VIMA's: the first pending goal's block
 
 
