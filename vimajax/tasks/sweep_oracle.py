@@ -62,8 +62,8 @@ def choose_push(episode, state, obj_pos, obj_quat, candidates_fn, avoid_collater
   Without `avoid_collateral` this is VIMA's oracle: the first pending goal's block to its target.
   With it (deviation), blocks are ranked by priority (higher first; e.g. the router's phase, so a
   block on its way is finished first) and then goal order, and the first (block, target) whose
-  push `push_is_clean` (with `clearance`, `margin`) is taken; if none is clean, VIMA's choice. Returns
-  (slot [], target [2]).
+  push `push_is_clean` (with `clearance`, `margin`) is taken; if none is clean, VIMA's choice.
+  Returns (slot [], target [2]).
   """
   g = episode.goals
   first = first_pending_block(episode, state)
