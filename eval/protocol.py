@@ -26,6 +26,7 @@ The rollout's own randomness (oracle pick points, sampling policies) uses attemp
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
@@ -151,6 +152,14 @@ def _set(dst, idx, val):
   return dst
 
 
+@functools.lru_cache(maxsize=32)
+def _level_sampler(level: str, tasks: tuple[str, ...] | None, variant: str | None):
+  """(TaskSet, variant notes, jitted sampler) of a level, kept so that repeated runs of a level
+  (several checkpoints, tests) reuse the traced and compiled sampler."""
+  ts, notes = level_taskset(level, tasks, variant)
+  return ts, notes, ro.make_sampler(ts)
+
+
 def make_level_runner(ts, policy_factory, executor="kinematic", *, num_envs: int, queue: int = 1,
                       observer=None, include_oracle_goals: bool = False,
                       start_lanes: int | None = None):
@@ -178,8 +187,7 @@ def run_level(level: str, policy_factory, *, episodes_per_task: int = 200, num_e
   runner: (policy, run) from `make_level_runner` to reuse across levels (None: built here on the
   level's TaskSet)."""
   t0 = time.time()
-  ts, notes = level_taskset(level, tasks, variant)
-  sampler = ro.make_sampler(ts)
+  ts, notes, sampler = _level_sampler(level, tuple(tasks) if tasks else None, variant)
   jobs, eps, keys, ok, attempt = _sample_level(ts, sampler, ts.names, episodes_per_task, num_envs,
                                                seed)
   t_sample = time.time() - t0
