@@ -6,7 +6,8 @@ views and zarr writing) at several batch sizes, with a profile split.
 
 Per batch size N and queue Q (`--queue`, episodes per env slot per call; each pair with its own
 source, i.e. compiled programs and warp buffers for N):
-1. warm-up: one source call of N x Q mixed-task requests (compile + run) -> `compile_s`; with
+1. warm-up: one source call of N mixed-task requests, one per env slot (compile + run; the program
+   is the one for N x Q requests, which ends when its last episode does) -> `compile_s`; with
    --oracle-split, the same episodes through a kinematic-executor rollout (oracle + task checks,
    no physics; one more compile) -> `oracle_only_s`, so physics ~ rollout - oracle_only_s;
 2. a real `gen.generate` run (fresh directory, same source, compiled programs reused) sized to
@@ -83,7 +84,8 @@ def bench_size(n, *, tasks, partition, backend, executor, store_rgb, budget_s, b
   cfg = schema.DataConfig(store_rgb=store_rgb)
   src = gen.make_source("sim", cfg, n, backend, executor, queue)
   cap = src.capacity  # requests per source call: n env slots x the source's queue
-  reqs = _requests(tasks, gen.canonical_partition(partition), cap, seed, start=10_000_000)
+  # one request per slot: the same compiled program as a full call, without waiting for Q rounds
+  reqs = _requests(tasks, gen.canonical_partition(partition), n, seed, start=10_000_000)
   raw, compile_s = _timed(src.generate, reqs)  # compile + one batch
   ok = np.asarray(raw["success"], bool)
   del raw
