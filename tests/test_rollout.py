@@ -144,3 +144,17 @@ def test_random_agent_end_to_end(taskset, sampler):
   acted = np.asarray(rec.acted)
   np.testing.assert_array_equal(lrec.action.pose1_position[acted[rows]],
                                 a.pose1_position[rows][acted[rows]])
+
+
+def test_grouped_sampler_gives_the_mixed_episodes(taskset, sampler):
+  """make_sampler(grouped=True): each task's envs through its own program, back in request order
+  (the GPU batches' path, from GROUPED_MIN_BATCH envs) -- the mixed sampler's episodes, bit for bit."""
+  names = ["rotate", "sweep_without_exceeding", "rotate", "visual_manipulation", "rotate"]
+  tids = jnp.asarray([taskset.task_id(n) for n in names], jnp.int32)
+  keys = jnp.stack([episode_key(n, "L1", 40 + i) for i, n in enumerate(names)])
+  want = sampler(keys, tids)  # 5 envs: below GROUPED_MIN_BATCH, the mixed program
+  got = R.make_sampler(taskset, grouped=True)(keys, tids)
+  for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got)):
+    assert a.dtype == b.dtype and a.shape == b.shape
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  assert np.asarray(got.task_id).tolist() == np.asarray(tids).tolist()

@@ -340,9 +340,41 @@ def batched_rollout(taskset: TaskSet, policy: Policy, executor, episodes: Episod
                  truncated=~c.succ & ~c.fail & (c.steps >= limit), limit=limit)
 
 
-def make_sampler(taskset: TaskSet):
-  """jit(vmap(sample)): keys [B] (typed or raw uint32 [B, 2]), task_ids int [B] -> Episode [B]."""
-  return jax.jit(jax.vmap(taskset.sample))
+GROUPED_MIN_BATCH = 256  # batches from this size sample task by task (`make_sampler`)
+
+
+def make_sampler(taskset: TaskSet, grouped: bool | None = None):
+  """keys [B] (typed or raw uint32 [B, 2]), task_ids int [B] (host values) -> Episode [B].
+
+  Mixed: jit(vmap(taskset.sample)). Under vmap the task switch becomes a select, so every env runs
+  EVERY task's sampler, rejection loops included. Grouped: each task's envs go through that task's
+  own jit(vmap(sample)) (batch padded to a power of two, so few programs), then back into request
+  order: the same episodes, bit for bit (tests/test_rollout.py); on the CPU 5.3x faster for 52
+  envs of the 13 train tasks (0.21 -> 0.04 s), for more compiles (13 small programs vs one).
+  grouped None: grouped from GROUPED_MIN_BATCH envs (the GPU's batches), mixed below (tests)."""
+  mixed = jax.jit(jax.vmap(taskset.sample))
+  if grouped is False or len(taskset.tasks) == 1:
+    return mixed
+  own = [jax.jit(jax.vmap(functools.partial(lambda k, t, c: t.sample(k, c), t=t, c=c)))
+         for t, c in zip(taskset.tasks, taskset.cfgs)]
+
+  def sample(keys, task_ids):
+    n = len(task_ids)
+    if not (grouped or n >= GROUPED_MIN_BATCH):
+      return mixed(keys, task_ids)
+    branch = taskset.branch_of[np.asarray(task_ids)]
+    parts, order = [], []
+    for b in np.unique(branch):
+      idx = np.flatnonzero(branch == b)
+      size = 1 << int(len(idx) - 1).bit_length()
+      pad = np.concatenate([idx, np.repeat(idx[-1:], size - len(idx))])
+      parts.append(jax.tree.map(lambda x, m=len(idx): x[:m], own[int(b)](keys[pad])))
+      order.append(idx)
+    inverse = np.empty(n, np.int64)
+    inverse[np.concatenate(order)] = np.arange(n)
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs)[inverse], *parts)
+
+  return sample
 
 
 def prepared_executor(taskset: TaskSet, executor):
