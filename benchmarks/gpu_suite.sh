@@ -77,7 +77,7 @@ stage_gen() {
 stage_oracles() {
   python3 -m benchmarks.oracles --seeds "${ORACLE_SEEDS:-1000}" --num-envs "${ORACLE_ENVS:-4096}" \
     --out "$ART/oracles.md" --json "$ART/oracles.json" ${ORACLE_TASKS:+--tasks "$ORACLE_TASKS"} \
-    $(qopt "${ORACLE_QUEUE:-}")
+    $(qopt "${ORACLE_QUEUE:-}") --dump-missed "$ART/oracle_missed.npz"
 }
 stage_eval() {
   python3 -m benchmarks.eval --part "${EVAL_PARTS:-oracle,agent}" --size 20M \

@@ -108,9 +108,12 @@ def _sample(ts, sampler, level, names, seeds, num_envs):
   return eps, [t for t, _ in order], np.asarray([a for _, a in order]), dict(resampled)
 
 
-def run_group(level, names, *, seeds, num_envs, executor, world, log=print, queue=1) -> dict:
+def run_group(level, names, *, seeds, num_envs, executor, world, log=print, queue=1,
+              keep_missed: bool = False) -> dict:
   """queue > 1: calls of num_envs x queue episodes through the num_envs slots of
-  `vimajax.rollout_queue` (same episodes as lockstep batches of num_envs)."""
+  `vimajax.rollout_queue` (same episodes as lockstep batches of num_envs). keep_missed: the
+  result's "missed" holds the Records of every episode that did not succeed (numpy, leading axis
+  = those episodes) with their task and attempt, to replay or inspect them."""
   from vimajax import rollout as R
   from vimajax.policy import oracle_policy
   from vimajax.sim_source import request_keys
@@ -128,6 +131,7 @@ def run_group(level, names, *, seeds, num_envs, executor, world, log=print, queu
   succ, fail = np.zeros(n, bool), np.zeros(n, bool)
   steps, trunc = np.zeros(n, np.int32), np.zeros(n, bool)
   t_compile, t_run = None, 0.0
+  missed_recs, missed_idx = [], []
   for s in range(0, n, cap):
     idx = np.arange(s, min(s + cap, n))
     pad = np.concatenate([idx, np.repeat(idx[-1:], cap - len(idx))])
@@ -146,6 +150,10 @@ def run_group(level, names, *, seeds, num_envs, executor, world, log=print, queu
     fail[idx] = np.asarray(rec.final_failure)[:m]
     steps[idx] = np.asarray(rec.steps)[:m]
     trunc[idx] = np.asarray(rec.truncated)[:m]
+    if keep_missed:
+      bad = np.flatnonzero(~succ[idx])
+      missed_recs.append(jax.tree.map(lambda x: np.asarray(x)[bad], rec))
+      missed_idx.append(idx[bad])
     log(f"  {level}: batch {s // cap + 1}/{-(-n // cap)} in {dt:.1f} s")
   lay = eps.layout
   active = np.asarray(lay.active)
@@ -174,7 +182,29 @@ def run_group(level, names, *, seeds, num_envs, executor, world, log=print, queu
   info = dict(level=level, tasks=names, episodes=n, sample_s=t_sample, first_batch_s=t_compile,
               steady_s=t_run, batches=n_batches, wall_s=time.time() - t0,
               queue=queue, steady_episodes_per_s=(n - min(n, cap)) / t_run if t_run > 0 else None)
-  return dict(cells=out, info=info)
+  res = dict(cells=out, info=info)
+  if keep_missed:
+    idx = np.concatenate(missed_idx)
+    res["missed"] = dict(task=tarr[idx], attempt=attempts[idx], level=np.full(len(idx), level),
+                         records=jax.tree.map(lambda *x: np.concatenate(x), *missed_recs))
+  return res
+
+
+def save_missed(path, groups_missed) -> int:
+  """The missed episodes of every group -> one .npz (no pickle: strings as unicode arrays):
+  task, level, attempt, and the Records fields flattened as rec/<field>[/<sub>]."""
+  arrays = {}
+  parts = [m for m in groups_missed if m is not None and len(m["attempt"])]
+  if not parts:
+    np.savez_compressed(path, attempt=np.zeros(0, np.int64))
+    return 0
+  for k in ("task", "level", "attempt"):
+    arrays[k] = np.concatenate([np.asarray(m[k]) for m in parts])
+  recs = jax.tree.map(lambda *x: np.concatenate(x), *[m["records"] for m in parts])
+  for kp, leaf in jax.tree_util.tree_flatten_with_path(recs)[0]:
+    arrays["rec/" + "/".join(str(getattr(k, "name", getattr(k, "key", k))) for k in kp)] = leaf
+  np.savez_compressed(path, **arrays)
+  return len(arrays["attempt"])
 
 
 def _hist(ids) -> dict:
@@ -252,6 +282,9 @@ def main(argv=None) -> int:
                       "physics, 1 = lockstep batches of --num-envs)")
   p.add_argument("--out", default=None, help="markdown table path")
   p.add_argument("--json", default=None)
+  p.add_argument("--dump-missed", default=None, metavar="NPZ",
+                 help="write the Records (per-step poses, actions, flags) of every episode that "
+                      "did not succeed, with task, level and attempt, to this .npz")
   p.add_argument("--no-record", dest="record", action="store_false")
   a = p.parse_args(argv)
   from vimajax.sim_source import default_executor, resolve_impl
@@ -272,12 +305,17 @@ def main(argv=None) -> int:
     from vimajax.world import World, WorldConfig
     world = World(WorldConfig(impl=impl, num_envs=a.num_envs if impl == "warp" else 1))
   t0 = time.time()
-  cells, infos = {}, []
+  cells, infos, missed = {}, [], []
   for level, names in gs:
     print(f"{level}: {len(names)} tasks x {a.seeds} episodes", flush=True)
     r = run_group(level, names, seeds=a.seeds, num_envs=a.num_envs, executor=executor,
-                  world=world, log=lambda m: print(m, flush=True), queue=queue)
+                  world=world, log=lambda m: print(m, flush=True), queue=queue,
+                  keep_missed=bool(a.dump_missed))
     cells.update(r["cells"])
+    if a.dump_missed:
+      missed.append(r["missed"])
+      print(f"missed episodes so far: {save_missed(a.dump_missed, missed)} -> {a.dump_missed}",
+            flush=True)
     infos.append(r["info"])
     _write(a, cells, dict(executor=executor, backend=impl, device=results.device_name(),
                           seeds=a.seeds, num_envs=a.num_envs, groups=infos,
