@@ -17,6 +17,9 @@ export MJX_WARP_ENABLED=true PYTHONUNBUFFERED=1
 export MUJOCO_GL=${MUJOCO_GL:-$(python3 vimajax/headless.py)}
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.6}  # room for Warp's own buffers
 export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
+# EXTRA_XLA_FLAGS, if set, is appended to XLA_FLAGS, e.g. --xla_gpu_autotune_level=0 to try a
+# shorter compile of the simulator programs (gen compile + first batch was 119.6 s at 4096 envs)
+export XLA_FLAGS="${XLA_FLAGS:-}${EXTRA_XLA_FLAGS:+ $EXTRA_XLA_FLAGS}"
 # VIMAJAX_GRAPH_MODE (auto|warp|jax|none), if set, is the CUDA-graph capture mode of every World
 # built without an explicit one (vimajax/world.py): pick it with the primprobe stage.
 
