@@ -13,7 +13,7 @@ import pytest
 
 from vimajax import gen
 from vimajax.data import inspect as dinspect
-from vimajax.data import objects, open_dataset, prompt_pieces, reader, schema, store
+from vimajax.data import objects, open_dataset, pack, prompt_pieces, reader, schema, store
 from vimajax.data.synthetic import SyntheticSource
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -61,7 +61,7 @@ def test_round_trip_shapes_dtypes_and_content(small):
     req = schema.EpisodeRequest(task, "train", int(ep["attempt"]), 0)
     raw = src.generate([req])
     assert ep["prompt"] == raw["prompt"][0]
-    ref = store.pack_episode(raw, 0, req, int(ep["success_index"]), ds.cfg)
+    ref = pack.pack_episode(raw, 0, req, int(ep["success_index"]), ds.cfg)
     for name in specs:
       np.testing.assert_array_equal(padded[name], ref[name], err_msg=name)
     # derived fields agree with their definitions

@@ -1,11 +1,11 @@
-"""The batched writer path: store.pack_shard equals np.stack of pack_episode, and write_shard writes
+"""The batched writer path: pack.pack_shard equals np.stack of pack_episode, and write_shard writes
 the files zarr itself writes (synthetic source; no simulator)."""
 
 import numpy as np
 import pytest
 import zarr
 
-from vimajax.data import schema, store
+from vimajax.data import pack, schema, store
 from vimajax.data.synthetic import SyntheticSource
 from vimajax.sim_source import PerEpisode
 
@@ -20,7 +20,7 @@ def _batch(cfg, attempts, tasks=TASKS):
 
 
 def _stacked(refs, cfg):
-  eps = [store.pack_episode(raw, b, req, k, cfg) for raw, b, req, k in refs]
+  eps = [pack.pack_episode(raw, b, req, k, cfg) for raw, b, req, k in refs]
   return {name: np.stack([e[name] for e in eps]) for name in eps[0]}
 
 
@@ -33,7 +33,7 @@ def _assert_same(got, want):
 
 def _with_device_views(raw, reqs, cfg):
   """The GPU source's form: view fields present, image and view fields as compact PerEpisode rows."""
-  eps = [store.pack_episode(raw, b, r, 0, cfg) for b, r in enumerate(reqs)]
+  eps = [pack.pack_episode(raw, b, r, 0, cfg) for b, r in enumerate(reqs)]
   out = dict(raw)
   frames = [int(e["num_steps"]) + 1 for e in eps]
   assets = [int(e["num_assets"]) for e in eps]
@@ -59,11 +59,11 @@ def test_pack_shard_equals_stacked_pack_episode(store_rgb):
   assert min(steps) < cfg.t_max  # padded steps and frames are covered
   assert len({r.task for _, _, r, _ in refs}) == len(TASKS)
   want = _stacked(refs, cfg)
-  _assert_same(store.pack_shard(refs, cfg), want)
+  _assert_same(pack.pack_shard(refs, cfg), want)
   # the GPU form of the same episodes gives the same arrays
   dev_a, dev_b = _with_device_views(raw_a, reqs_a, cfg), _with_device_views(raw_b, reqs_b, cfg)
   dev_refs = [({id(raw_a): dev_a, id(raw_b): dev_b}[id(raw)], b, r, k) for raw, b, r, k in refs]
-  _assert_same(store.pack_shard(dev_refs, cfg), want)
+  _assert_same(pack.pack_shard(dev_refs, cfg), want)
   _assert_same(_stacked(dev_refs, cfg), want)
 
 
@@ -71,14 +71,14 @@ def test_pack_shard_overwrites_reused_arrays():
   cfg = schema.DataConfig(store_rgb=False)
   raw, reqs = _batch(cfg, range(2))
   dev = _with_device_views(raw, reqs, cfg)
-  first = store.pack_shard([(dev, b, r, 0) for b, r in enumerate(reqs)], cfg)
+  first = pack.pack_shard([(dev, b, r, 0) for b, r in enumerate(reqs)], cfg)
   for a in first.values():
     a[...] = 1  # stale contents everywhere, padding included
   refs = [(dev, b, r, 3) for b, r in reversed(list(enumerate(reqs)))]
-  again = store.pack_shard(refs, cfg, out=first)
+  again = pack.pack_shard(refs, cfg, out=first)
   assert again["seg"] is first["seg"]
   _assert_same(again, _stacked(refs, cfg))
-  smaller = store.pack_shard(refs[:3], cfg, out=first)  # another size: fresh arrays
+  smaller = pack.pack_shard(refs[:3], cfg, out=first)  # another size: fresh arrays
   assert smaller["seg"] is not first["seg"]
   _assert_same(smaller, _stacked(refs[:3], cfg))
 
@@ -110,8 +110,8 @@ def test_pack_shard_raises_the_errors_of_pack_episode():
   if (names[0] != raw["asset_name"][0]).any():
     cases["asset_name must list|not used in the prompt"] = _bad(raw, asset_name=names)
   for match, bad in cases.items():
-    for pack in (lambda: store.pack_episode(bad, 0, reqs[0], 0, cfg),
-                 lambda: store.pack_shard([(bad, 0, reqs[0], 0)], cfg)):
+    for pack in (lambda: pack.pack_episode(bad, 0, reqs[0], 0, cfg),
+                 lambda: pack.pack_shard([(bad, 0, reqs[0], 0)], cfg)):
       with pytest.raises(schema.SchemaError, match=match):
         pack()
 
@@ -134,7 +134,7 @@ def _files(root):
 def test_write_shard_writes_zarrs_bytes(tmp_path, store_rgb):
   cfg = schema.DataConfig(store_rgb=store_rgb)
   raw, reqs = _batch(cfg, range(1), TASKS[:3])
-  arrays = store.pack_shard([(raw, b, r, 0) for b, r in enumerate(reqs)], cfg)
+  arrays = pack.pack_shard([(raw, b, r, 0) for b, r in enumerate(reqs)], cfg)
   _zarr_write(tmp_path / "by-zarr", arrays)
   (tmp_path / "ds").mkdir()
   entry = store.write_shard(tmp_path / "ds", 4, arrays)
@@ -153,7 +153,7 @@ def test_write_shard_writes_zarrs_bytes(tmp_path, store_rgb):
 def test_write_shard_checksum_of_noncontiguous_arrays(tmp_path):
   cfg = schema.DataConfig(store_rgb=False)
   raw, reqs = _batch(cfg, range(1), TASKS[:2])
-  arrays = store.pack_shard([(raw, b, r, 0) for b, r in enumerate(reqs)] * 2, cfg)
+  arrays = pack.pack_shard([(raw, b, r, 0) for b, r in enumerate(reqs)] * 2, cfg)
   strided = {k: a[::2] for k, a in arrays.items()}
   entry = store.write_shard(tmp_path, 0, strided)
   assert entry["checksum"] == store.content_checksum(strided)
@@ -168,8 +168,8 @@ def test_pack_shard_checks_compact_row_indices():
   seg = dev["seg"]
   dev["seg"] = PerEpisode(seg.rows, [seg.index[0], [len(seg.rows)]], seg.item_shape)
   with pytest.raises(schema.SchemaError, match="field seg: episode rows .* out of range"):
-    store.pack_shard([(dev, b, r, 0) for b, r in enumerate(reqs)], cfg)
+    pack.pack_shard([(dev, b, r, 0) for b, r in enumerate(reqs)], cfg)
   # rows of another dtype are cast, as pack_episode casts them
   dev["seg"] = PerEpisode(seg.rows.astype(np.int32), seg.index, seg.item_shape)
   refs = [(dev, b, r, 0) for b, r in enumerate(reqs)]
-  _assert_same(store.pack_shard(refs, cfg), _stacked(refs, cfg))
+  _assert_same(pack.pack_shard(refs, cfg), _stacked(refs, cfg))

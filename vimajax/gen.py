@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vimajax.data import schema, store
+from vimajax.data import pack, schema, store
 from vimajax.data.synthetic import SyntheticSource
 
 DEFAULT_OUT = "data/vima-small"
@@ -241,7 +241,7 @@ class _Committer:
   def _write(self, s, refs):
     t0 = time.perf_counter()
     # each thread refills its last shard's arrays: no fresh ~4 MB per episode to page-fault
-    arrays = store.pack_shard(refs, self.cfg, out=getattr(self.buffers, "arrays", None))
+    arrays = pack.pack_shard(refs, self.cfg, out=getattr(self.buffers, "arrays", None))
     self.buffers.arrays = arrays
     entry = store.write_shard(self.root, s, arrays)
     return entry, time.perf_counter() - t0

@@ -30,7 +30,6 @@ import zarr
 from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec, ShardingCodec, ShardingCodecIndexLocation
 
 from vimajax.data import schema
-from vimajax.data.pack import pack_episode, pack_shard, split_prompt  # noqa: F401 (API)
 
 FORMAT, FORMAT_VERSION = "vimajax.demos", 1
 MANIFEST, SUMMARY, LOCK = "manifest.json", "summary.json", ".lock"

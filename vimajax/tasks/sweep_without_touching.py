@@ -15,8 +15,9 @@ otherwise -> the rectangle centre (0.39, 0) (`oracle_vima`). Deviations as task 
 movable block and >= LINE_MARGIN (3 cm) from the line (distractors as far from the zone). VIMA's
 targets end every phase-3 block at (0.39, +-0.03) and every phase-2 block at one lane spot, so in
 physics a later push shoved a placed block on (CPU, MJX-Warp: 49 of 160 episodes, up to 5 cm;
-13 of 240 with these targets) or carried a parked one in. With VIMA's targets the H100 measured
-93.7% (63 failures, not observed: the CPU did not reproduce them, 240 of 240 succeeded).
+13 of 240 with these targets) or carried a parked one in. With the previous oracle (4 targets per phase,
+no clearance) the H100 measured 93.7% (63 failures, cause unknown: the CPU did not reproduce
+them, 240 of 240 succeeded).
 """
 from __future__ import annotations
 
