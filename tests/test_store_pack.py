@@ -110,10 +110,10 @@ def test_pack_shard_raises_the_errors_of_pack_episode():
   if (names[0] != raw["asset_name"][0]).any():
     cases["asset_name must list|not used in the prompt"] = _bad(raw, asset_name=names)
   for match, bad in cases.items():
-    for pack in (lambda: pack.pack_episode(bad, 0, reqs[0], 0, cfg),
-                 lambda: pack.pack_shard([(bad, 0, reqs[0], 0)], cfg)):
+    for run in (lambda: pack.pack_episode(bad, 0, reqs[0], 0, cfg),
+                lambda: pack.pack_shard([(bad, 0, reqs[0], 0)], cfg)):
       with pytest.raises(schema.SchemaError, match=match):
-        pack()
+        run()
 
 
 def _zarr_write(root, arrays):
