@@ -15,78 +15,34 @@ changes the episodes. Dataset slot j holds success j // n_tasks of task j % n_ta
 holds slots [s * shard_size, (s + 1) * shard_size). Rerunning with the
 same arguments after a kill continues from the last committed shard and redoes identical work; other
 arguments against an existing directory are an error. See vimajax/data/store.py for the format.
+
+The code: argument names and their checks in `vimajax.gen_spec`, the generation loop in
+`vimajax.gen_loop`, the shard writer in `vimajax.gen_commit`; this module re-exports their names.
 """
 from __future__ import annotations
 
 import argparse
-import collections
-import concurrent.futures
 import importlib
 import importlib.util
 import json
-import math
 import platform
 import sys
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
-from vimajax.data import pack, schema, store
+from vimajax.data import schema, store
 from vimajax.data.synthetic import SyntheticSource
+from vimajax.gen_commit import _Committer  # noqa: F401
+from vimajax.gen_loop import _Plan, _allocate, _profile, _run  # noqa: F401
+from vimajax.gen_spec import (  # noqa: F401
+    BACKENDS, EXECUTORS, SOURCES, GenError, canonical_partition, resolve_tasks, valid_task_names)
 
 DEFAULT_OUT = "data/vima-small"
-BACKENDS = ("auto", "jax", "warp")
-SOURCES = ("auto", "sim", "synthetic")
 # The simulator source: SIM_HOOK[0].SIM_HOOK[1](cfg, num_envs, backend, executor, queue) ->
 # schema.EpisodeSource (executor, queue: None for its defaults).
 SIM_HOOK = ("vimajax.sim_source", "make_episode_source")
-
-
-class GenError(ValueError):
-  """Bad generation arguments."""
-
-
-def valid_task_names() -> tuple[str, ...]:
-  """Task names from the registry (`vimajax.tasks.ALL_TASKS`) when it exists, else spec §0.2."""
-  try:
-    tasks = importlib.import_module("vimajax.tasks")
-    all_tasks = getattr(tasks, "ALL_TASKS")
-  except (ImportError, AttributeError):
-    return schema.TASK_NAMES
-  names = [t if isinstance(t, str) else getattr(t, "name", str(t)) for t in all_tasks]
-  return tuple(names)
-
-
-def canonical_partition(name: str) -> str:
-  """Spec partition name (vima-bench §5.2); the level names L1..L4 are accepted as aliases."""
-  name = schema.PARTITION_ALIASES.get(name, name)
-  if name not in schema.PARTITION_TASKS:
-    valid = list(schema.PARTITIONS) + list(schema.PARTITION_ALIASES)
-    raise GenError(f"unknown partition {name!r}; valid: {', '.join(valid)}")
-  return name
-
-
-def resolve_tasks(spec: str, partition: str) -> list[str]:
-  """'all' -> the partition's tasks; 'a,b' -> validated names, in the given order."""
-  partition = canonical_partition(partition)
-  in_partition = schema.PARTITION_TASKS[partition]
-  if spec == "all":
-    return list(in_partition)
-  names = [s.strip() for s in spec.split(",") if s.strip()]
-  valid = valid_task_names()
-  for n in names:
-    if n not in valid:
-      raise GenError(f"unknown task {n!r}; valid task names: {', '.join(valid)} (or 'all')")
-    if n not in in_partition:
-      raise GenError(f"task {n!r} is not in partition {partition!r}; its tasks: {', '.join(in_partition)}")
-  if len(set(names)) != len(names) or not names:
-    raise GenError(f"--tasks must list distinct task names, got {spec!r}")
-  return names
-
-
-EXECUTORS = ("auto", "kinematic", "physics")
 
 
 def make_source(name: str, cfg: schema.DataConfig, num_envs: int, backend: str,
@@ -135,38 +91,6 @@ def _versions() -> dict:
   except Exception:  # noqa: BLE001 -- an uninstalled checkout has no metadata
     out["vimajax"] = "unknown"
   return out
-
-
-class _Plan:
-  """Slot order of the dataset: slot j = (tasks[j % n], success j // n)."""
-
-  def __init__(self, tasks, per_task, shard_size):
-    self.tasks, self.per_task, self.shard_size = tasks, per_task, shard_size
-    self.total = len(tasks) * per_task
-    self.num_shards = math.ceil(self.total / shard_size)
-
-  def slot(self, j):
-    return self.tasks[j % len(self.tasks)], j // len(self.tasks)
-
-  def shard_slots(self, s):
-    return range(s * self.shard_size, min((s + 1) * self.shard_size, self.total))
-
-
-def _allocate(need, tried, succeeded, next_attempt, capacity, tasks, partition, seed):
-  """Requests for this round: per task, enough consecutive attempts for its need at its success rate."""
-  want = {}
-  for t in tasks:
-    if need[t]:
-      p = (succeeded[t] + 9) / (tried[t] + 10)
-      want[t] = math.ceil(need[t] / p) + 1
-  total = sum(want.values())
-  if total > capacity:
-    want = {t: max(1, w * capacity // total) for t, w in want.items()}
-    while sum(want.values()) > capacity:
-      big = max(want, key=lambda t: (want[t], t))
-      want[big] -= 1
-  return [schema.EpisodeRequest(t, partition, next_attempt[t] + i, seed)
-          for t in tasks if want.get(t) for i in range(want[t])]
 
 
 def generate(out: str | Path = DEFAULT_OUT, *, tasks: str = "all", episodes_per_task: int = 4,
@@ -221,184 +145,6 @@ def generate(out: str | Path = DEFAULT_OUT, *, tasks: str = "all", episodes_per_
     store.write_json_atomic(root / store.MANIFEST, manifest)
     return _run(root, manifest, plan, src, cfg, partition, seed, src.capacity, progress, log,
                 max_seconds, writers)
-
-
-class _Committer:
-  """Packs and writes shards on a pool of threads (overlapping generation) and records them in the
-  manifest strictly in shard order: a shard written but not yet recorded when the run dies is
-  debris, removed on resume (store.clean_debris)."""
-
-  def __init__(self, root, manifest, cfg, workers=None):
-    import os
-    self.root, self.manifest, self.cfg = root, manifest, cfg
-    self.workers = workers or max(1, min(16, (os.cpu_count() or 2) - 1))
-    self.pool = concurrent.futures.ThreadPoolExecutor(self.workers, thread_name_prefix="commit")
-    self.pending = collections.deque()
-    self.buffers = threading.local()  # per writer thread: the arrays of its last shard
-    self.busy_s = 0.0  # summed worker time packing + writing
-    self.wait_s = 0.0  # time the generator waited for the writers
-
-  def _write(self, s, refs):
-    t0 = time.perf_counter()
-    # each thread refills its last shard's arrays: no fresh ~4 MB per episode to page-fault
-    arrays = pack.pack_shard(refs, self.cfg, out=getattr(self.buffers, "arrays", None))
-    self.buffers.arrays = arrays
-    entry = store.write_shard(self.root, s, arrays)
-    return entry, time.perf_counter() - t0
-
-  def _record(self, fut, counts, state):
-    entry, busy = fut.result()  # re-raises a writer error
-    self.busy_s += busy
-    entry["counts"], entry["state"] = counts, state
-    m = self.manifest
-    m["shards"].append(entry)
-    m["counts"] = {t: v["kept"] for t, v in state.items()}
-    m["failed"] = {t: v["failed"] for t, v in state.items()}
-    m["num_episodes"] = sum(m["counts"].values())
-
-  def _record_ready(self, keep):
-    """Record the finished shards at the head of the queue, waiting for the oldest while more than
-    `keep` are pending, then rewrite the manifest once for all of them (its rewrite grows with the
-    shard count: ~30 ms at 340 shards of 13 tasks, dev CPU)."""
-    recorded = 0
-    try:
-      while self.pending and (len(self.pending) > keep or self.pending[0][0].done()):
-        self._record(*self.pending.popleft())
-        recorded += 1
-    finally:
-      if recorded:
-        store.write_json_atomic(self.root / store.MANIFEST, self.manifest)
-
-  def submit(self, s, refs, counts, state):
-    t0 = time.perf_counter()
-    self._record_ready(keep=2 * self.workers - 1)  # bounds memory: at most 2 x workers in flight
-    self.wait_s += time.perf_counter() - t0
-    self.pending.append((self.pool.submit(self._write, s, refs), counts, state))
-
-  def close(self):
-    t0 = time.perf_counter()
-    try:
-      while self.pending:
-        self._record_ready(keep=len(self.pending) - 1)
-    finally:
-      for fut, _, _ in self.pending:
-        fut.cancel()
-      self.pool.shutdown(wait=True)
-      self.wait_s += time.perf_counter() - t0
-
-
-def _run(root, manifest, plan, src, cfg, partition, seed, capacity, progress, log, max_seconds=None,
-         writers=None):
-  from tqdm import tqdm
-  tasks = plan.tasks
-  last = manifest["shards"][-1]["state"] if manifest["shards"] else {}
-  gen_k = {t: last.get(t, {}).get("kept", 0) for t in tasks}
-  next_attempt = {t: last.get(t, {}).get("next_attempt", 0) for t in tasks}
-  found = {t: {} for t in tasks}  # k -> packed episode (not yet committed)
-  succ_attempt = {t: {} for t in tasks}
-  tried = {t: 0 for t in tasks}
-  succeeded = {t: 0 for t in tasks}
-  s = len(manifest["shards"])
-  committed = sum(x["num_episodes"] for x in manifest["shards"])
-  t0, new_eps, failed_run = time.time(), 0, 0
-  bar = tqdm(total=plan.total, initial=committed, unit="ep", disable=not progress,
-             desc="vimajax.gen", dynamic_ncols=True, file=sys.stderr)
-
-  committer = _Committer(root, manifest, cfg, writers)
-  gen_s, tried_run = 0.0, 0
-
-  def postfix():
-    parts = [f"{schema.TASK_NAMES.index(t) + 1:02d}:{gen_k[t]}" for t in tasks]
-    return " ".join(parts) + f" failed:{failed_run}"
-
-  try:
-    while s < plan.num_shards:
-      slots = plan.shard_slots(s)
-      if all(plan.slot(j)[1] in found[plan.slot(j)[0]] for j in slots):
-        refs = [found[t].pop(k) for t, k in map(plan.slot, slots)]
-        kept = {t: 0 for t in tasks}
-        for j in range(slots.stop):
-          kept[plan.slot(j)[0]] += 1
-        state = {}
-        for t in tasks:
-          prev = last.get(t, {"kept": 0, "next_attempt": 0})
-          cursor = succ_attempt[t][kept[t] - 1] + 1 if kept[t] > prev["kept"] else prev["next_attempt"]
-          state[t] = {"kept": kept[t], "next_attempt": cursor, "failed": cursor - kept[t]}
-        last = state
-        counts = {t: sum(1 for j in slots if plan.slot(j)[0] == t) for t in tasks}
-        committer.submit(s, refs, counts, state)
-        s += 1
-        continue
-      if max_seconds is not None and tried_run and time.time() - t0 > max_seconds:
-        break  # every shard complete so far is committed (the branch above runs first)
-      need, j = {t: 0 for t in tasks}, slots.start
-      while j < plan.total:  # look ahead whole shards until the batch can be filled
-        t, k = plan.slot(j)
-        need[t] += k >= gen_k[t]
-        j += 1
-        if j % plan.shard_size == 0 and sum(need.values()) >= capacity:
-          break
-      for t in tasks:  # successes already found beyond the window are not needed again
-        need[t] = max(0, min(need[t], plan.per_task - gen_k[t]))
-      requests = _allocate(need, tried, succeeded, next_attempt, capacity, tasks, partition, seed)
-      for t in tasks:
-        if tried[t] > 50 * plan.per_task + 1000 and succeeded[t] * 20 < tried[t]:
-          raise GenError(f"task {t}: only {succeeded[t]} successes in {tried[t]} attempts; giving up")
-      t_gen = time.perf_counter()
-      raw = src.generate(requests)
-      gen_s += time.perf_counter() - t_gen
-      tried_run += 1
-      for b, req in enumerate(requests):
-        t = req.task
-        next_attempt[t] = req.attempt + 1
-        tried[t] += 1
-        ok = bool(raw["success"][b])
-        succeeded[t] += ok
-        failed_run += (not ok) and gen_k[t] < plan.per_task  # surplus attempts are not failures
-        if ok and gen_k[t] < plan.per_task:
-          found[t][gen_k[t]] = (raw, b, req, gen_k[t])  # packed by the committer
-          succ_attempt[t][gen_k[t]] = req.attempt
-          gen_k[t] += 1
-          new_eps += 1
-          bar.update(1)
-      bar.set_postfix_str(postfix())
-  finally:
-    committer.close()
-  bar.close()
-  wall = time.time() - t0
-  complete = s >= plan.num_shards
-  manifest["complete"] = complete
-  store.write_json_atomic(root / store.MANIFEST, manifest)
-  size = sum(x["bytes"] for x in manifest["shards"])
-  summary = {
-      "out": str(root), "complete": complete, "source": src.name, "synthetic": src.synthetic,
-      "partition": partition, "seed": seed, "tasks": tasks, "num_episodes": manifest["num_episodes"],
-      "counts": manifest["counts"], "failed": manifest["failed"],
-      "this_run": {"new_episodes": new_eps,
-                   "committed_episodes": manifest["num_episodes"] - committed, "attempts": sum(tried.values()), "failed": failed_run,
-                   "wall_s": round(wall, 3),
-                   "episodes_per_s": round(new_eps / wall, 3) if wall > 0 else None,
-                   "num_envs": src.num_envs, "capacity": capacity, "backend": src.backend,
-                   "profile": _profile(src, gen_s, committer)},
-      "num_shards": len(manifest["shards"]), "bytes": size,
-      "bytes_per_episode": size // max(1, manifest["num_episodes"]),
-  }
-  store.write_json_atomic(root / store.SUMMARY, summary)
-  log(f"vimajax.gen: {summary['num_episodes']} episodes ({sum(manifest['failed'].values())} failed "
-      f"attempts discarded) in {root}, {size / 2**20:.1f} MiB; this run {new_eps} new episodes in "
-      f"{wall:.1f} s ({summary['this_run']['episodes_per_s']} ep/s), source={src.name}"
-      + (" (SYNTHETIC)" if src.synthetic else ""))
-  return summary
-
-
-def _profile(src, gen_s, committer) -> dict:
-  """Seconds per phase of this run: source calls (and the source's own split when it keeps one),
-  summed writer-thread time (pack + zarr), and time the generator waited for the writers."""
-  out = {"source_s": round(gen_s, 3), "write_busy_s": round(committer.busy_s, 3),
-         "write_wait_s": round(committer.wait_s, 3), "writers": committer.workers}
-  for k, v in getattr(src, "timings", {}).items():
-    out[f"source_{k}" + ("" if k == "batches" else "_s")] = round(v, 3)
-  return out
 
 
 def main(argv=None) -> int:
