@@ -22,142 +22,31 @@ Seeds (fixed, disjoint from training): episode e of (level, task), sampling atte
 VIMA's evaluation wrapper, a failed sampling (Episode.ok False) is retried with the next attempt,
 up to MAX_ATTEMPTS; an episode never sampled counts as a failure and is reported ("unsampled").
 The rollout's own randomness (oracle pick points, sampling policies) uses attempt ROLLOUT_STREAM.
+
+Levels and their TaskSets live in `eval.levels`, keys and sampling in `eval.sampling`, checkpoint
+loading and an agent's inputs in `eval.agents`; this module re-exports their names.
 """
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import sys
 import time
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from eval import tables, variants
+from eval.agents import agent_io, load_checkpoint
+from eval.levels import (  # noqa: F401
+    EVAL_LEVELS, ProtocolError, level_taskset, parse_levels, rollout_taskset)
+from eval.sampling import (  # noqa: F401
+    EVAL_SEED, MAX_ATTEMPTS, ROLLOUT_STREAM, _keys, _level_sampler, _sample_level, _set, eval_key)
 from vimajax import policy as pol
 from vimajax import rollout as ro
-from vimajax.tasks import PARTITIONS, episode_key
 
-EVAL_LEVELS = ("L1", "L2", "L3", "L4")
-EVAL_SEED = 2023
-MAX_ATTEMPTS = 10
-ROLLOUT_STREAM = 1000  # the attempt index whose key drives the rollout (policy / oracle draws)
 EXECUTORS = ("kinematic", "physics")
-
-
-class ProtocolError(ValueError):
-  """Bad protocol arguments (levels, policy, executor)."""
-
-
-def parse_levels(spec: str) -> list[str]:
-  """"L1..L4" (a range), "L1,L3" (a list) or "L2" -> level names; unknown names are an error."""
-  spec = (spec or "").replace(" ", "")
-
-  def check(name):
-    if name not in EVAL_LEVELS:
-      raise ProtocolError(f"unknown level {name!r}; valid levels: {', '.join(EVAL_LEVELS)} "
-                          f"(a range L1..L4 or a list L1,L3)")
-    return name
-
-  if ".." in spec:
-    a, _, b = spec.partition("..")
-    i, j = EVAL_LEVELS.index(check(a)), EVAL_LEVELS.index(check(b))
-    if i > j:
-      raise ProtocolError(f"empty level range {spec!r}")
-    return list(EVAL_LEVELS[i:j + 1])
-  names = [check(x) for x in spec.split(",") if x] if spec else []
-  if not names:
-    raise ProtocolError(f"no levels given; valid levels: {', '.join(EVAL_LEVELS)}")
-  return list(dict.fromkeys(names))
-
-
-def eval_key(task: str, level: str, episode: int, attempt: int = 0, seed: int = EVAL_SEED):
-  return jax.random.fold_in(episode_key(task, level, episode, seed), attempt)
-
-
-def level_taskset(level: str, tasks=None, variant: str | None = None):
-  """The TaskSet of a level (its tasks in paper order, optionally a subset) and variant notes."""
-  names = list(PARTITIONS[level])
-  if tasks:
-    bad = sorted(set(tasks) - set(names))
-    if bad:
-      raise ProtocolError(f"tasks {bad} are not in level {level}; its tasks: {', '.join(names)}")
-    names = [n for n in names if n in tasks]
-  configs, notes = {}, {}
-  if variant == "more_distractors":
-    from vimajax.tasks import task_config
-    for n in names:
-      cfg, field = variants.more_distractors(n, task_config(n, level))
-      configs[n], notes[n] = cfg, field or "unsupported"
-  return ro.TaskSet(names, level, configs=configs or None), notes
-
-
-def rollout_taskset(variant: str | None = None):
-  """The TaskSet the rollout of every level runs on: all tasks of L1-L4 (paper order), each with
-  its config at the first level that has it. The rollout reads a config only through the step
-  limit, so one compiled program serves all levels when every task's limit agrees across levels
-  (it does for the standard pools); None where a variant makes them differ (then per level)."""
-  first, limits = {}, {}
-  for level in EVAL_LEVELS:
-    ts, _ = level_taskset(level, None, variant)
-    for name, cfg, lim in zip(ts.names, ts.cfgs, ts.limits.tolist()):
-      if limits.setdefault(name, lim) != lim:
-        return None
-      first.setdefault(name, cfg)
-  names = sorted(first, key=lambda n: ro.TASK_NAMES.index(n))
-  return ro.TaskSet(names, None, configs=first)
-
-
-def _sample_level(ts, sampler, names, per_task, num_envs, seed):
-  """Episodes of every (task, e) with retries -> (episode pytree [N] on host, keys [N], ok [N])."""
-  jobs = [(n, e) for n in names for e in range(per_task)]
-  attempt = np.zeros(len(jobs), np.int32)
-  ok = np.zeros(len(jobs), bool)
-  eps = None
-  for a in range(MAX_ATTEMPTS):
-    todo = np.flatnonzero(~ok)
-    if not len(todo):
-      break
-    for s in range(0, len(todo), num_envs):
-      idx = todo[s:s + num_envs]
-      pad = np.concatenate([idx, np.repeat(idx[-1:], num_envs - len(idx))])
-      keys = _keys([jobs[i] for i in pad], ts.level, a, seed)
-      tids = jnp.asarray([ts.task_id(jobs[i][0]) for i in pad], jnp.int32)
-      out = jax.device_get(sampler(keys, tids))
-      if eps is None:
-        eps = jax.tree.map(lambda x: np.zeros((len(jobs),) + x.shape[1:], x.dtype), out)
-      good = np.asarray(out.ok)[:len(idx)]
-      put = idx[good]
-      eps = jax.tree.map(lambda d, x: _set(d, put, x[:len(idx)][good]), eps, out)
-      ok[put], attempt[put] = True, a
-  keys = np.asarray(_keys(jobs, ts.level, ROLLOUT_STREAM, seed))
-  return jobs, eps, keys, ok, attempt
-
-
-def _keys(jobs, level, attempt, seed):
-  """Raw keys uint32 [len(jobs), 2] of (task, episode) jobs (one vmapped fold_in per task)."""
-  out = np.zeros((len(jobs), 2), np.uint32)
-  for name in dict.fromkeys(j[0] for j in jobs):
-    sel = np.asarray([j[0] == name for j in jobs])
-    ep = jnp.asarray([j[1] for j in jobs if j[0] == name], jnp.int32)
-    out[sel] = np.asarray(jax.vmap(lambda e: eval_key(name, level, e, attempt, seed))(ep))
-  return jnp.asarray(out)
-
-
-def _set(dst, idx, val):
-  dst[idx] = val
-  return dst
-
-
-@functools.lru_cache(maxsize=32)
-def _level_sampler(level: str, tasks: tuple[str, ...] | None, variant: str | None):
-  """(TaskSet, variant notes, jitted sampler) of a level, kept so that repeated runs of a level
-  (several checkpoints, tests) reuse the traced and compiled sampler."""
-  ts, notes = level_taskset(level, tasks, variant)
-  return ts, notes, ro.make_sampler(ts)
 
 
 def make_level_runner(ts, policy_factory, executor="kinematic", *, num_envs: int, queue: int = 1,
@@ -300,64 +189,6 @@ def _executor(name, num_envs: int, backend: str = "auto"):
   from vimajax.world import World, WorldConfig
   impl = resolve_impl(backend)
   return ro.PhysicsExecutor(World(WorldConfig(impl=impl, num_envs=num_envs if impl == "warp" else 1)))
-
-
-# ------------------------------------------------------------------------------ learned agents
-def load_checkpoint(run_dir) -> dict:
-  """A training run directory (config.json + checkpoints/{best,latest}) -> model, params and the
-  input spec it was trained with (obs/prompt slots, objects/frames, tokenizer)."""
-  import ml_collections
-  import orbax.checkpoint as ocp
-  from train import input_pipeline, train_lib
-  run = Path(run_dir)
-  if not (run / "config.json").is_file():
-    raise ProtocolError(f"{run} has no config.json (expected a train.bc workdir)")
-  cfg = ml_collections.ConfigDict(json.loads((run / "config.json").read_text()))
-  mc, model, _ = train_lib.build_model(cfg)
-  params = None
-  for sub in ("best", "latest"):
-    mgr = ocp.CheckpointManager((run / "checkpoints" / sub).absolute())
-    step = mgr.latest_step()
-    if step is not None:
-      state = mgr.restore(step, args=ocp.args.StandardRestore())
-      params = state["params"] if isinstance(state, dict) else state.params
-      break
-  if params is None:
-    raise ProtocolError(f"no checkpoint under {run / 'checkpoints'} (best or latest)")
-  spec = input_pipeline.make_spec(cfg, mc)
-  tok = input_pipeline.tokenizer_for(cfg.lm.name, cfg.lm.path)
-  return dict(model=model, params=params, spec=spec, tokenizer=tok, method=mc.model, size=mc.size,
-              lm_name=cfg.lm.name)
-
-
-def agent_io(ag: dict, executor, num_envs: int, variant: str | None):
-  """-> (observer for the rollout, prompt_builder(episodes, taskset, keys) -> PromptObs [B])."""
-  from vimajax.world import World, WorldConfig
-  spec = ag["spec"]
-  if isinstance(executor, ro.PhysicsExecutor):
-    world = executor.world
-  else:
-    world = World(WorldConfig())
-  if world.config.impl == "warp":  # GPU: observations and prompt images by the warp ray tracer
-    from vimajax.data.schema import DataConfig
-    from vimajax.render import WarpRenderer
-    from vimajax.sim_render import WarpItems
-    observer = pol.WarpObserver(WarpRenderer(world, num_envs), spec.obs_slots, spec.objects,
-                                spec.frames)
-    prompts_obs = pol.ItemsObserver(WarpItems(world, num_envs, DataConfig()), spec.objects,
-                                    spec.frames)
-  else:
-    cpu = pol.CpuObserver(world, spec.obs_slots, spec.objects, spec.frames)
-    observer = prompts_obs = cpu
-  transform = variants.prompt_transform(variant, ag["lm_name"])
-
-  def prompt_builder(episodes, ts, keys):
-    p = pol.build_prompts(episodes, ts, ag["tokenizer"], prompts_obs,
-                          max_items=spec.max_prompt_items,
-                          prompt_slots=spec.prompt_slots, transform=transform, keys=keys)
-    return jax.tree.map(jnp.asarray, p)
-
-  return observer, prompt_builder
 
 
 def main(argv=None) -> int:
