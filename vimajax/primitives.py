@@ -29,24 +29,24 @@ speed that also slows to meet each object ahead at 0.3 m/s; C back off 6 mm, lif
 
 A failed primitive (unreachable waypoint, NaN action, NaN physics, step bound reached) sets
 `failed`; an env whose physics went non-finite is reset to its layout (arm at home).
+
+The controller's `Sense` of the world (`sense`, `make_sense`) lives in `vimajax.primitive_sense`,
+`with_model` (the config's model-derived gains and feed-forward) in `vimajax.primitive_model`; this
+module re-exports them.
 """
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 from flax import struct
 
-from vimajax import ik
-from vimajax import kinematics as kin
-from vimajax import scene
 from vimajax.control import control_pick_place, control_push  # noqa: F401
 from vimajax.motion import (PICK, POS_HIGH, POS_LOW, PUSH, Ctrl, Plan, PrimitiveConfig,  # noqa: F401
                             Sense, clip_action, init_ctrl, plan_pick_place, plan_push)
 from vimajax.numerics import full_precision
+from vimajax.primitive_model import _INERTIA_CACHE, _arm_inertia, _tool_yaw, with_model  # noqa: F401
+from vimajax.primitive_sense import _half_height, _yaw, make_sense, sense  # noqa: F401
 
 
 @struct.dataclass
@@ -58,52 +58,6 @@ class PrimitiveInfo:
 
 
 # ------------------------------------------------------------------------------------ world loop
-def _half_height(quat, size):
-  """World-z half extent of boxes with quat (wxyz) [S, 4] and full size [S, 3]. -> [S]."""
-  w, x, y, z = quat[:, 0], quat[:, 1], quat[:, 2], quat[:, 3]
-  r2 = jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)
-  return 0.5 * jnp.sum(jnp.abs(r2) * size, -1)
-
-
-def _yaw(quat):
-  """Yaw of wxyz quaternions [S, 4] -> [S]."""
-  w, x, y, z = quat[:, 0], quat[:, 1], quat[:, 2], quat[:, 3]
-  return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-
-
-def make_sense(pos, quat, size, active, contacts, held, tip, speed, spin, bad) -> Sense:
-  """Sense from raw arrays: slot pos [S, 3], quat [S, 4], size [S, 3], active [S], the
-  entity contact matrix [S + 2, S + 2] (0 ground, 1 tool, 2 + i slot i), held slot, tip pos [3],
-  max object speed, angular speed of each slot [S], non-finite flag."""
-  half = _half_height(quat, size)
-  top = jnp.where(active, pos[:, 2] + half, -1.0)
-  tip_row = contacts[1]
-  slot_hit = tip_row[2:]
-  tip_slot = jnp.where(slot_hit.any(), jnp.argmax(slot_hit), -1).astype(jnp.int32)
-  h = jnp.maximum(held, 0)
-  held_touch = (held >= 0) & contacts[2 + h].at[1].set(False).any()
-  tip_z = tip[2]
-  held_bottom = jnp.where(held >= 0, pos[h, 2] - half[h], tip_z - 0.005)
-  return Sense(tip_z=tip_z, tip_xy=tip[:2], tip_slot=tip_slot, tip_any=tip_row.any(),
-               held=jnp.asarray(held, jnp.int32), held_touch=held_touch, held_bottom=held_bottom,
-               held_spin=jnp.where(held >= 0, spin[h], 0.0),
-               xy=pos[:, :2], top=top, radius=0.5 * jnp.linalg.norm(size[:, :2], axis=-1),
-               half_xy=0.5 * size[:, :2], yaw=_yaw(quat),
-               speed=speed, bad=bad)
-
-
-def sense(world, state, contacts=None) -> Sense:
-  """Sense of one env; `contacts` [S + 2, S + 2]: a precomputed `world.contacts(state)`."""
-  contacts = world.contacts(state) if contacts is None else contacts
-  pos, quat = world.object_poses(state)
-  d = state.data
-  bad = ~(jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel)))
-  tip = world.tool_tip_pose(state)[0]
-  return make_sense(pos, quat, state.layout.size, state.layout.active, contacts,
-                    state.held, tip, world.max_object_speed(state),
-                    jnp.linalg.norm(d.qvel[world.ix.slot_dof[:, 3:]], axis=-1), bad)
-
-
 def _suction(world, st, attach, slot, release):
   """Applies the controller's attach / release to the world's weld hook, per env, by select."""
   a = world.attach(st, slot)
@@ -120,49 +74,6 @@ def _suction(world, st, attach, slot, release):
   return st.replace(data=st.data.replace(eq_active=jnp.where(release, r.data.eq_active,
                                                              st.data.eq_active), qvel=qvel),
                     held=jnp.where(release, r.held, st.held))
-
-
-def with_model(cfg: PrimitiveConfig, m, arm_dof) -> PrimitiveConfig:
-  """Takes dt, the gains, the velocity feed-forward lead (damping / kp) and the acceleration
-  feed-forward (arm mass matrix / kp, tool-yaw Jacobian at a mid-workspace pose) from a compiled
-  MuJoCo model (host work, at trace time)."""
-  kp = np.asarray(m.actuator_gainprm[:6, 0], np.float64)
-  lead = cfg.lead or tuple(float(x) for x in m.dof_damping[arm_dof] / kp)
-  accel_ff, yaw_jac = cfg.accel_ff, cfg.yaw_jac
-  if not accel_ff:
-    mm, jy = _arm_inertia(m, tuple(int(i) for i in arm_dof))
-    accel_ff = tuple(float(x) for x in (mm / kp[:, None]).ravel())
-    yaw_jac = tuple(float(x) for x in jy)
-  return dataclasses.replace(cfg, dt=float(m.opt.timestep), lead=lead, accel_ff=accel_ff,
-                             yaw_jac=yaw_jac, kp=tuple(float(x) for x in kp))
-
-
-_INERTIA_CACHE = {}
-
-
-def _arm_inertia(m, arm_dof):
-  """Arm block of the mass matrix [6, 6] and d(tool yaw)/dq [6] with the tip over (0.5, 0, 0.15)
-  (host values, cached per model; also when first called inside a trace)."""
-  key = (id(m), arm_dof)
-  if key not in _INERTIA_CACHE:
-    with jax.ensure_compile_time_eval():
-      q, _, _, _ = ik.solve(np.array([0.5, 0.0, 0.15], np.float32), 0.0,
-                            np.asarray(scene.HOME_QPOS, np.float32), wrap=False)
-      q = np.asarray(q, np.float64)
-      jy = np.asarray(jax.jacfwd(_tool_yaw)(jnp.asarray(q, jnp.float32)), np.float64)
-    d = mujoco.MjData(m)
-    d.qpos[:] = m.qpos0
-    d.qpos[np.asarray(m.jnt_qposadr)[np.asarray(m.dof_jntid)[list(arm_dof)]]] = q
-    mujoco.mj_forward(m, d)
-    full = np.zeros((m.nv, m.nv))
-    mujoco.mj_fullM(m, d, full)
-    _INERTIA_CACHE[key] = (full[np.ix_(arm_dof, arm_dof)], jy)
-  return _INERTIA_CACHE[key]
-
-
-def _tool_yaw(q):
-  _, r = kin.fk_tool_tip(q)
-  return jnp.arctan2(r[1, 0], r[0, 0])
 
 
 KINDS = {"pick_place": (plan_pick_place, control_pick_place),
