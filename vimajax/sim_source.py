@@ -24,6 +24,9 @@ is done). Calls are padded to `capacity` (copies of the last request, never run:
 the runner) and a program compiled for a task set also serves any subset of it; each episode's result
 depends only on its own request, so the queue does not change the data (tested).
 `timings` accumulates seconds per phase (rollout = oracle + physics, render, host) for benchmarks.
+
+The argument checks (`resolve_impl`, `default_executor`, `default_queue`, `SimSourceError`) live in
+`vimajax.sim_config`, `PerEpisode` in `vimajax.per_episode`; this module re-exports them.
 """
 from __future__ import annotations
 
@@ -41,37 +44,11 @@ import numpy as np
 
 from vimajax.data import schema
 from vimajax.layout import SEG_FIRST_OBJECT
+from vimajax.per_episode import PerEpisode  # noqa: F401
+from vimajax.sim_config import (BACKENDS, EXECUTORS, MAX_CALL_EPISODES,  # noqa: F401
+                                SimSourceError, default_executor, default_queue, resolve_impl)
 
-EXECUTORS = ("kinematic", "physics")
-BACKENDS = ("auto", "jax", "warp")
 VIEW_KEYS = ("bbox", "crop", "mask", "index")
-MAX_CALL_EPISODES = 16384  # cap of the default queue: one call's frames stay in host memory
-
-
-class SimSourceError(ValueError):
-  """Bad simulator-source arguments."""
-
-
-def resolve_impl(backend: str) -> str:
-  """World impl of a backend name: "warp" | "jax" ("auto": warp on a GPU)."""
-  if backend not in BACKENDS:
-    raise SimSourceError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
-  if backend == "auto":
-    return "warp" if jax.default_backend() == "gpu" else "jax"
-  return backend
-
-
-def default_executor(backend: str) -> str:
-  """'physics' on the warp backend or a GPU, else 'kinematic'."""
-  return "physics" if resolve_impl(backend) == "warp" or jax.default_backend() == "gpu" else "kinematic"
-
-
-def default_queue(executor: str, num_envs: int) -> int:
-  """Episodes per env slot per call: the physics executor queues (episode-level continuous
-  batching, `vimajax.rollout_queue`) up to 4 per slot and at most 16384 per call (host memory of
-  the rendered frames); the kinematic executor runs lockstep (1)."""
-  from vimajax.rollout_queue import DEFAULT_QUEUE
-  return max(1, min(DEFAULT_QUEUE, MAX_CALL_EPISODES // num_envs)) if executor == "physics" else 1
 
 
 def world_qpos(world, layout, pos, quat):
@@ -100,37 +77,6 @@ def request_keys(jobs, level: str):
 def _keys_fn(task, level, seed):
   from vimajax.tasks import episode_key
   return jax.jit(jax.vmap(lambda a: episode_key(task, level, a, seed)))
-
-
-class PerEpisode:
-  """An image field of a source batch: compact rows [M, ...] and, per episode, the row of each of
-  its leading slots. `x[b]` is episode b padded to `item_shape` with `fill` (what `np.stack` of the
-  padded episodes would hold at b, without the memory); slices and `np.asarray(x)` stack."""
-
-  def __init__(self, rows: np.ndarray, index: list, item_shape: tuple, fill=0):
-    self.rows, self.index, self.item_shape, self.fill = rows, index, tuple(item_shape), fill
-    self.dtype = rows.dtype
-
-  @property
-  def shape(self):
-    return (len(self.index),) + self.item_shape
-
-  def __len__(self):
-    return len(self.index)
-
-  def __getitem__(self, b):
-    if isinstance(b, slice):
-      return np.stack([self[i] for i in range(len(self))[b]]) if len(range(len(self))[b]) else \
-          np.zeros((0,) + self.item_shape, self.dtype)
-    out = np.full(self.item_shape, self.fill, self.dtype)
-    idx = self.index[b]
-    if len(idx):
-      out[:len(idx)] = self.rows[np.asarray(idx)]
-    return out
-
-  def __array__(self, dtype=None, copy=None):
-    out = self[:]
-    return out if dtype is None else out.astype(dtype)
 
 
 class SimSource(schema.EpisodeSource):
