@@ -10,7 +10,7 @@ one compiled rollout (`vimajax.rollout`):
 privileged fields (object poses, task state; the episode is in its carry), a learned agent reads
 only `images` (object crops/boxes or frames, `models.Images` without the batch axis) and `ee`.
 `PromptObs` is the multimodal prompt in the model's format (items + prompt images), built on the
-host before the rollout (`vimajax.rollout.prompt_obs`); the oracle takes None.
+host before the rollout (`build_prompts` below); the oracle takes None.
 
 `needs_images` / `needs_prompt` tell the rollout and the harness what to render; the oracle needs
 neither, so an oracle rollout never renders.

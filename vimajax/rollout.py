@@ -28,7 +28,7 @@ reset) are written for ONE env and vmapped in `batched_rollout`; the executor al
   one loop; `batch_run` when the set uses one end effector) in the MJX world, JAX or Warp (env b
   is world b); the constraint check runs on the settled poses only.
 Observers (what a learned policy sees: `observer(episode, pos, quat, exec_state) -> models.Images`)
-live in `vimajax.policy` (CpuObserver for CPU tests, WarpObserver for the GPU).
+live in `vimajax.observers` (CpuObserver for CPU tests, WarpObserver for the GPU).
 
 `TaskSet` and `make_sampler` live in `vimajax.taskset`, the executors in `vimajax.executors`; this
 module re-exports them.

@@ -146,7 +146,7 @@ def pack_episode(raw: dict, b: int, req: schema.EpisodeRequest, success_index: i
 
 
 def _compact_rows(name: str, field, dtype: np.dtype):
-  """(name, rows, index, fill) of a compact source field (vimajax.sim_source.PerEpisode: episode b
+  """(name, rows, index, fill) of a compact source field (vimajax.per_episode.PerEpisode: episode b
   is rows[index[b]] padded with fill); None: copy field[b] (a plain array, or rows of another
   dtype or row shape)."""
   rows, index = getattr(field, "rows", None), getattr(field, "index", None)
