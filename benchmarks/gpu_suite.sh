@@ -114,10 +114,14 @@ for s in "$@"; do
   fi
   lim_var="LIMIT_$s"; lim=${!lim_var:-${LIMIT[$s]:-300}}
   echo "=== $s (limit ${lim}s) $(date -u +%T)" | tee -a "$OUT/log.txt"
-  t0=$SECONDS
+  t0=$SECONDS; from=$(($(wc -l < "$OUT/log.txt") + 1))
   export -f "stage_$s"
   timeout -k 10 "$lim" bash -c "stage_$s" 2>&1 | grep --line-buffered -v '^Module .* took' | tee -a "$OUT/log.txt"
   rc=${PIPESTATUS[0]}
-  echo "=== $s done rc=$rc in $((SECONDS - t0)) s" | tee -a "$OUT/log.txt"
+  # MJX-Warp prints each overflow once per world and step (its second line names the type): a
+  # contact/constraint buffer overflow drops contacts, so count them per stage (ITERATIONS and
+  # LS_ITERATIONS are the solver's iteration limits, not lost contacts)
+  over=$(tail -n +"$from" "$OUT/log.txt" | grep -o 'OverflowType\.[A-Z_]*' | sort | uniq -c | tr -s ' \n' ' ')
+  echo "=== $s done rc=$rc in $((SECONDS - t0)) s; MJX-Warp overflow prints: ${over:-none}" | tee -a "$OUT/log.txt"
   pack
 done
