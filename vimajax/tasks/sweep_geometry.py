@@ -202,6 +202,6 @@ def phase_candidates_13(xy):
   c1, c2, c3 = (jnp.asarray(c) for c in CANDIDATES_13)
   c2 = c2.at[1, 1].set(jnp.maximum(jnp.abs(xy[1]), Y_DIV + 0.01))
   c = jnp.where(ph == 1, c1, jnp.where(ph == 2, c2, c3))
-  c = c * jnp.stack([jnp.ones(c.shape[0]), sgn * jnp.ones(c.shape[0])], -1)
+  c = c.at[:, 1].multiply(sgn)  # to the block's side
   vima = phase_target_13(xy)
   return c.at[0].set(vima), ph.astype(jnp.float32), vima
