@@ -1,0 +1,52 @@
+#!/usr/bin/env bash
+# Packs the wheels that the physics and model stages of benchmarks/gpu_suite.sh need into two
+# carries instead of four (run on the development machine, from the project root, after
+# ../shared/device/stage-wheels.sh has filled .whl/ and .whl-p*/).
+#
+# The wheels are unpacked into one site tree, Warp's examples, tests and warp-clang.so are
+# dropped (warp-clang only compiles CPU kernels; Warp loads it only if present), and the tree is
+# compressed with xz (warp.so: 112 MB as deflated in the wheel, 78 MB as xz). Left out: grain,
+# array_record, tensorboardX, portpicker, websockets, glfw (training's input pipeline and
+# logging, and the viewer); the `train` stage still needs the full .whl set.
+#
+# Output: .whl-pL0/ (the first ~50 MB) and .whl-pL1/ (the rest, the pyopengl wheel, a sha256
+# and install-lean.sh). On the GPU host, in two calls back to back:
+#   run(command="mkdir -p /tmp/stash && cp .whl-pL0/* /tmp/stash/", carry=[".whl-pL0"])
+#   run(command="bash .whl-pL1/install-lean.sh && export PYTHONPATH=/tmp/site && ...",
+#       carry=[".whl-pL1", "cache/minilm"])
+set -euo pipefail
+keep="mujoco- mujoco_mjx- trimesh- shapely- mapbox_earcut- mink- qpsolvers- daqp- zarr- numcodecs-
+  donfig- google_crc32c- ml_collections-"
+work=$(mktemp -d)
+trap 'rm -rf "$work"' EXIT
+mkdir -p "$work/site"
+for prefix in $keep; do
+  wheel=$(ls .whl/"$prefix"[0-9]*.whl)
+  unzip -q -o "$wheel" -d "$work/site"
+done
+warp_sum=$(ls .whl/warp_lang-*.sha256)
+warp_wheel="$work/$(basename "$warp_sum" .sha256)"
+cat $(ls .whl-p*/warp_lang-*.part* | sort -V) > "$warp_wheel"
+(cd "$work" && sha256sum -c --quiet "$OLDPWD/$warp_sum")
+unzip -q -o "$warp_wheel" -d "$work/site"
+rm -rf "$work/site/warp/examples" "$work/site/warp/tests" "$work/site/warp/bin/warp-clang.so" "$warp_wheel"
+tar -C "$work/site" -cf - . | xz -9e -T2 > "$work/site.tar.xz"
+rm -rf .whl-pL0 .whl-pL1 && mkdir .whl-pL0 .whl-pL1
+split -b 51800000 -d -a 1 "$work/site.tar.xz" "$work/site.tar.xz.part"
+mv "$work/site.tar.xz.part0" .whl-pL0/
+mv "$work"/site.tar.xz.part[1-9] .whl-pL1/
+cp .whl/pyopengl-*.whl .whl-pL1/
+(cd "$work" && sha256sum site.tar.xz) > .whl-pL1/site.tar.xz.sha256
+cat > .whl-pL1/install-lean.sh <<'EOF'
+# On the GPU host, from the project root: joins /tmp/stash/site.tar.xz.part0 (carried in
+# .whl-pL0 by the call before) with the parts here, checks them and unpacks into /tmp/site.
+set -e
+cat /tmp/stash/site.tar.xz.part0 $(ls .whl-pL1/site.tar.xz.part* | sort -V) > /tmp/site.tar.xz
+(cd /tmp && sha256sum -c --quiet "$OLDPWD/.whl-pL1/site.tar.xz.sha256")
+mkdir -p /tmp/site
+python3 -c "import tarfile; tarfile.open('/tmp/site.tar.xz', 'r:xz').extractall('/tmp/site', filter='fully_trusted')"
+python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .whl-pL1/pyopengl-*.whl
+echo installed-lean
+EOF
+grep -qx '/.whl-pL\*/' .git/info/exclude 2>/dev/null || echo '/.whl-pL*/' >> .git/info/exclude
+du -sh .whl-pL0 .whl-pL1
