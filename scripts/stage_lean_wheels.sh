@@ -6,10 +6,10 @@
 # The wheels are unpacked into one site tree, Warp's examples, tests and warp-clang.so are
 # dropped (warp-clang only compiles CPU kernels; Warp loads it only if present), and the tree is
 # compressed with xz (warp.so: 112 MB as deflated in the wheel, 78 MB as xz). Left out: grain,
-# array_record, tensorboardX, portpicker, websockets, glfw (training's input pipeline and
-# logging, and the viewer); the `train` stage still needs the full .whl set.
+# array_record, tensorboardX, portpicker and websockets (training's input pipeline and
+# logging, and the viewer's server); the `train` stage still needs the full .whl set.
 #
-# Output: .whl-pL0/ (the first ~50 MB) and .whl-pL1/ (the rest, the pyopengl wheel, a sha256
+# Output: .whl-pL0/ (the first ~50 MB) and .whl-pL1/ (the rest, the pyopengl and glfw wheels, a sha256
 # and install-lean.sh). On the GPU host, in two calls back to back:
 #   run(command="mkdir -p /tmp/stash && cp .whl-pL0/* /tmp/stash/", carry=[".whl-pL0"])
 #   run(command="bash .whl-pL1/install-lean.sh && export PYTHONPATH=/tmp/site && ...",
@@ -35,7 +35,7 @@ rm -rf .whl-pL0 .whl-pL1 && mkdir .whl-pL0 .whl-pL1
 split -b 51800000 -d -a 1 "$work/site.tar.xz" "$work/site.tar.xz.part"
 mv "$work/site.tar.xz.part0" .whl-pL0/
 mv "$work"/site.tar.xz.part[1-9] .whl-pL1/
-cp .whl/pyopengl-*.whl .whl-pL1/
+cp .whl/pyopengl-*.whl .whl/glfw-*.whl .whl-pL1/
 (cd "$work" && sha256sum site.tar.xz) > .whl-pL1/site.tar.xz.sha256
 cat > .whl-pL1/install-lean.sh <<'EOF'
 # On the GPU host, from the project root: joins /tmp/stash/site.tar.xz.part0 (carried in
@@ -45,7 +45,7 @@ cat /tmp/stash/site.tar.xz.part0 $(ls .whl-pL1/site.tar.xz.part* | sort -V) > /t
 (cd /tmp && sha256sum -c --quiet "$OLDPWD/.whl-pL1/site.tar.xz.sha256")
 mkdir -p /tmp/site
 python3 -c "import tarfile; tarfile.open('/tmp/site.tar.xz', 'r:xz').extractall('/tmp/site', filter='fully_trusted')"
-python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .whl-pL1/pyopengl-*.whl
+python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .whl-pL1/*.whl
 echo installed-lean
 EOF
 grep -qx '/.whl-pL\*/' .git/info/exclude 2>/dev/null || echo '/.whl-pL*/' >> .git/info/exclude
