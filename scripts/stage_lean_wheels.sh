@@ -5,12 +5,12 @@
 #
 # The wheels are unpacked into one site tree, Warp's examples, tests and warp-clang.so are
 # dropped (warp-clang only compiles CPU kernels; Warp loads it only if present), and the tree is
-# compressed with xz (warp.so: 112 MB as deflated in the wheel, 78 MB as xz). Left out: grain,
+# compressed with xz (warp.so: 110 MiB as deflated in the wheel, 74 MiB as xz). Left out: grain,
 # array_record, tensorboardX, portpicker and websockets (training's input pipeline and
 # logging, and the viewer's server); the `train` stage still needs the full .whl set.
 #
-# Output: .whl-pL0/ (the first ~50 MB) and .whl-pL1/ (the rest, the pyopengl and glfw wheels, a sha256
-# and install-lean.sh). On the GPU host, in two calls back to back:
+# Output: .whl-pL0/ (the first ~50 MB) and .whl-pL1/ (the rest, the pyopengl and glfw wheels,
+# a sha256 and install-lean.sh); .gitignore's /.whl-p*/ covers both. On the GPU host, in two calls back to back:
 #   run(command="mkdir -p /tmp/stash && cp .whl-pL0/* /tmp/stash/", carry=[".whl-pL0"])
 #   run(command="bash .whl-pL1/install-lean.sh && export PYTHONPATH=/tmp/site && ...",
 #       carry=[".whl-pL1", "cache/minilm"])
@@ -48,5 +48,4 @@ python3 -c "import tarfile; tarfile.open('/tmp/site.tar.xz', 'r:xz').extractall(
 python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .whl-pL1/*.whl
 echo installed-lean
 EOF
-grep -qx '/.whl-pL\*/' .git/info/exclude 2>/dev/null || echo '/.whl-pL*/' >> .git/info/exclude
 du -sh .whl-pL0 .whl-pL1
