@@ -10,7 +10,8 @@
 # logging, and the viewer's server); the `train` stage still needs the full .whl set.
 #
 # Output: .whl-pL0/ (the first ~50 MB) and .whl-pL1/ (the rest, the pyopengl and glfw wheels,
-# a sha256 and install-lean.sh); .gitignore's /.whl-p*/ covers both. On the GPU host, in two calls back to back:
+# a sha256 and install-lean.sh); .gitignore's /.whl-p*/ covers both.
+# On the GPU host, in two calls back to back:
 #   run(command="mkdir -p /tmp/stash && cp .whl-pL0/* /tmp/stash/", carry=[".whl-pL0"])
 #   run(command="bash .whl-pL1/install-lean.sh && export PYTHONPATH=/tmp/site && ...",
 #       carry=[".whl-pL1", "cache/minilm"])
@@ -29,7 +30,8 @@ warp_wheel="$work/$(basename "$warp_sum" .sha256)"
 cat $(ls .whl-p*/warp_lang-*.part* | sort -V) > "$warp_wheel"
 (cd "$work" && sha256sum -c --quiet "$OLDPWD/$warp_sum")
 unzip -q -o "$warp_wheel" -d "$work/site"
-rm -rf "$work/site/warp/examples" "$work/site/warp/tests" "$work/site/warp/bin/warp-clang.so" "$warp_wheel"
+rm -rf "$work/site/warp/examples" "$work/site/warp/tests" "$work/site/warp/bin/warp-clang.so" \
+  "$warp_wheel"
 tar -C "$work/site" -cf - . | xz -9e -T2 > "$work/site.tar.xz"
 rm -rf .whl-pL0 .whl-pL1 && mkdir .whl-pL0 .whl-pL1
 split -b 51800000 -d -a 1 "$work/site.tar.xz" "$work/site.tar.xz.part"
