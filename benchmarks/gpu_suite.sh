@@ -65,7 +65,7 @@ stage_primprobe() {
 }
 stage_model() {
   python3 -m benchmarks.model --sizes "${MODEL_SIZES:-20M,92M,200M}" --batch 128 --max-seconds "${MODEL_SECONDS:-120}" \
-    ${MODEL_DROPOUT:+--dropout "$MODEL_DROPOUT"}
+    ${MODEL_DROPOUT:+--dropout "$MODEL_DROPOUT"} ${MODEL_PROFILE:+--profile "$MODEL_PROFILE"}
 }
 stage_train() {
   python3 -m benchmarks.train --sizes "${TRAIN_SIZES:-2M,20M,200M}" --batch 128 --max-seconds "${TRAIN_SECONDS:-150}" \

@@ -422,6 +422,8 @@ def main(argv=None) -> int:
                   help="budget for all sizes and dropout variants, compile included (timed loops "
                   "get their share)")
   args = ap.parse_args(argv)
+  if args.iters < 1 or args.warmup < 0:
+    ap.error(f"--iters must be >= 1 and --warmup >= 0 (got {args.iters}, {args.warmup})")
   bad = [s for s in args.sizes.split(",") if s not in sizes.ALL_SIZES]
   if bad:
     ap.error(f"unknown sizes {bad}; choose from {list(sizes.ALL_SIZES)}")
