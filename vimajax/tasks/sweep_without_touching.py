@@ -16,12 +16,16 @@ movable block and >= LINE_MARGIN (3 cm) from the line (distractors as far from t
 targets end every phase-3 block at (0.39, +-0.03) and every phase-2 block at one lane spot, so in
 physics a later push shoved a placed block on (CPU, MJX-Warp: 49 of 160 episodes, up to 5 cm;
 13 of 240 with these targets) or carried a parked one in. With the previous oracle (4 targets per phase,
-no clearance) the H100 measured 93.7% (63 failures, cause unknown: the CPU did not reproduce
-them, 240 of 240 succeeded).
+no clearance) the H100 measured 93.7% (63 failures); with these targets 95.5% (45 failures; the CPU
+did not reproduce them, 240 of 240 succeeded). 44 of the 45 were the turn onto a block just pushed
+(`push_start`), so pose0 now lies up to 2 cm behind the block centre (not yet run on a GPU).
 """
 from __future__ import annotations
 
 import dataclasses
+
+import jax
+import jax.numpy as jnp
 
 from vimajax.layout import SPATULA
 from vimajax.tasks import base, sweep_oracle, sweeps
@@ -61,7 +65,46 @@ def _candidates(episode):
 # LINE_MARGIN from the line (distractors as far from the zone), among 12 targets per phase.
 CLEARANCE = 0.05
 LINE_MARGIN = 0.03
-oracle = sweep_oracle.make_oracle(_candidates, True, CLEARANCE, LINE_MARGIN)
+# Deviation: pose0 lies START_BACKOFFS[i] behind the block centre (along the push), the largest
+# that keeps pose0 in the workspace and adds no object to the blade's corridor; the primitive adds
+# its own 2 cm. VIMA's pose0 = the centre puts the blade face 1.75 cm from it, inside the corner
+# of a block turned 10-80 deg (reach along d up to 2.12 cm), and the blade descends once within
+# push_align_tol (1 cm) of its start. When the previous push turned ~90 deg on the same block
+# (router phase 1 -> 2 and 2 -> 3) the blade arrives across the block from its last end, 2.5-4 cm
+# from the centre, lands on it and flings it 15-40 cm out of the workspace: 44 of the H100's 45
+# misses (MJX-Warp, 1000 L4 episodes, seed 7). 2 cm more puts the face >= 2.75 cm from the centre
+# even 1 cm early.
+START_BACKOFFS = (0.02, 0.015, 0.01, 0.005, 0.0)
+
+
+def push_start(episode, obj_pos, slot, target):
+  """pose0 [2] of the push of block `slot` to `target` [2]: the block centre moved back along
+  the push by the largest START_BACKOFFS entry that stays in the workspace and leaves the set of
+  blocks the kinematic push model carries (`sweeps.push_hits`) unchanged."""
+  movable = episode.layout.active & ~episode.layout.fixed
+  centre = obj_pos[slot, :2]
+  d = target - centre
+  d = d / jnp.maximum(jnp.linalg.norm(d), 1e-9)
+  hits = sweeps.push_hits(obj_pos, movable, centre, target)
+  backoffs = jnp.asarray(START_BACKOFFS, jnp.float32)
+
+  def usable(k):
+    p = centre - k * d
+    inside = jnp.all(p >= jnp.asarray(sweeps.WS_LOW)) & jnp.all(p <= jnp.asarray(sweeps.WS_HIGH))
+    return inside & jnp.all(sweeps.push_hits(obj_pos, movable, p, target) == hits)
+
+  ok = jax.vmap(usable)(backoffs) | (backoffs == 0.0)
+  return centre - backoffs[jnp.argmax(ok)] * d
+
+
+def oracle(key, episode, state, obj_pos, obj_quat) -> base.Action:
+  """The registry oracle: `sweep_oracle.choose_push` (clean pushes, see above) from `push_start`."""
+  del key
+  s, t = sweep_oracle.choose_push(episode, state, obj_pos, obj_quat, sweeps.phase_candidates_13,
+                                  True, CLEARANCE, LINE_MARGIN)
+  return sweep_oracle.to_action(push_start(episode, obj_pos, s, t), t)
+
+
 oracle_vima = sweep_oracle.make_oracle(_candidates, False)  # VIMA's: the first pending goal's block
 
 
