@@ -354,14 +354,34 @@ def bench(model_name, size, args, lm, lm_params, lm_label, budget, variants=("th
   return results
 
 
+def frozen_lm_stopper(params, n_trainable: int = 2):
+  """-> fn(params) with stop_gradient on the language model's frozen leaves (all but its last
+  n_trainable layers, as train.optim labels them; the train configs' lm.n_trainable is 2).
+  Training zeroes those gradients before the optimiser, so XLA drops their computation; a plain
+  value_and_grad over every leaf would time (and count) work that training never does."""
+  from models import language
+  lm = params["params"].get("lm")
+  if lm is None:
+    return lambda p: p
+  n_trainable = min(n_trainable, language.num_layers_of(lm))  # the CPU stand-in LM has no layers
+  labels = language.trainable_labels(lm, n_trainable)
+  frozen = jax.tree.map(lambda lab: lab == language.FROZEN, labels)
+
+  def stop(p):
+    lm_p = jax.tree.map(lambda f, x: jax.lax.stop_gradient(x) if f else x, frozen, p["params"]["lm"])
+    return {"params": dict(p["params"], lm=lm_p)}
+  return stop
+
+
 def bench_variant(model, params, batch, variant, args, by_module, budget, label="") -> dict:
   """Traces, compiles and times one fwd+bwd step with dropout `variant`; budget() -> the timed
   loop's seconds (asked after the compile; 0: just the minimum iterations). With --profile, then
   profiles --profile-steps more steps into <--profile>/<label> and prints the kernel summary."""
   deterministic = variant == "off"
+  freeze = frozen_lm_stopper(params)
 
   def loss(p, batch, key):
-    return loss_fn(model.apply(p, batch, deterministic, rngs={"dropout": key}), batch)[0]
+    return loss_fn(model.apply(freeze(p), batch, deterministic, rngs={"dropout": key}), batch)[0]
 
   key = dropout_key(variant)
   t0 = time.perf_counter()

@@ -135,7 +135,10 @@ def action_loss(logits: tuple, bins: jax.Array, step_mask: jax.Array) -> tuple[j
   for i, (lg, name) in enumerate(zip(logits, HEAD_NAMES)):
     lg = lg.astype(jnp.float32)
     logp = jax.nn.log_softmax(lg, axis=-1)
-    ce = -jnp.take_along_axis(logp, bins[..., i:i + 1].astype(jnp.int32), axis=-1)[..., 0]
+    # the label's log-probability by a one-hot select, not a gather (whose gradient would be a
+    # scatter-add); exact, and safe for logp = -inf off the label
+    label = jax.nn.one_hot(bins[..., i], lg.shape[-1], dtype=bool)
+    ce = -jnp.sum(jnp.where(label, logp, 0.0), axis=-1)
     ce_mean = (ce * m).sum() / n_valid
     acc = ((jnp.argmax(lg, -1) == bins[..., i]) * m).sum() / n_valid
     total = total + LOSS_WEIGHTS[i] * ce_mean

@@ -32,6 +32,17 @@ NEG_FUTURE = float(jnp.finfo(jnp.float32).min)
 _init = nn.initializers.normal(0.02)
 
 
+def onehot_take(table, idx):
+  """table [N, D], int idx [...] -> table[idx] [..., D], as a one-hot matmul in full precision.
+
+  Same values as the gather (one exact product per output), but its gradient wrt the table is a
+  matmul instead of a scatter-add: position ids repeat across the batch and within a row (masked
+  slots), and colliding scatter-adds serialise on GPUs (H100, VIMA-200M fwd+bwd: 17 scatter
+  fusions took 140 of 334 ms per step)."""
+  onehot = jax.nn.one_hot(idx, table.shape[0], dtype=table.dtype)
+  return jnp.einsum("...n,nd->...d", onehot, table, precision=jax.lax.Precision.HIGHEST)
+
+
 def attention_bias(q_idx, k_idx, key_mask, causal: bool):
   """Additive float32 bias [B, 1, Lq, Lk] from query/key slot indices [Lq], [Lk] and mask [B, Lk]."""
   bias = jnp.where(key_mask[:, None, None, :], 0.0, NEG_MASKED)
@@ -141,10 +152,10 @@ class XAttnGPT(nn.Module):
 
   def prompt_features(self, prompt, prompt_pos):
     """prompt [B, L_p, E], ids [B, L_p] -> prompt + table[ids] (what every layer's K/V sees)."""
-    return (prompt + self.xattn_positions_embed(prompt_pos)).astype(self.dtype)
+    return (prompt + onehot_take(self.xattn_positions_embed.embedding, prompt_pos)).astype(self.dtype)
 
   def _embed(self, x, pos, deterministic):
-    x = (x + self.positions_embed(pos)).astype(self.dtype)
+    x = (x + onehot_take(self.positions_embed.embedding, pos)).astype(self.dtype)
     return self.drop(x, deterministic=deterministic)
 
   def __call__(self, x, mask, pos, prompt, prompt_mask, deterministic=True):
@@ -214,8 +225,9 @@ class GPTStack(nn.Module):
     length = x.shape[1]
     idx = jnp.arange(length)
     bias = attention_bias(idx, idx, mask, causal=True)
-    x = x + nn.Embed(self.n_positions, self.embed_dim, embedding_init=_init,
-                     name="positions_embed")(pos)
+    table = nn.Embed(self.n_positions, self.embed_dim, embedding_init=_init,
+                     name="positions_embed").embedding
+    x = x + onehot_take(table, pos)
     x = nn.Dropout(self.dropout)(x.astype(self.dtype), deterministic=deterministic)
     for i in range(self.n_layers):
       x = SABlock(self.embed_dim, self.heads, self.dropout, self.dtype, name=f"h_{i}")(

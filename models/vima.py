@@ -35,7 +35,7 @@ from flax import linen as nn
 from flax import struct
 
 from models import action as act
-from models.controller import XAttnGPT
+from models.controller import XAttnGPT, onehot_take
 from models.obj_encoder import MLP, ObjectEncoder, StackedMLP, torch_linear
 from models.sizes import ModelConfig
 
@@ -113,12 +113,17 @@ def assemble_prompt(prompt: Prompt, word_emb, img_tok, img_mask, length: int):
   kind, start = take(prompt.item_type), take(ends - counts)
   j = jnp.clip(slots[None] - start, 0, k - 1)
   p = take(prompt.image)
-  b = jnp.arange(item.shape[0])[:, None]
   is_word = inside & (kind == WORD)
   is_img = inside & (kind == IMAGE)
-  tok = jnp.where(is_word[..., None], take_along(word_emb, item),
-                  jnp.where(is_img[..., None], img_tok[b, p, j].astype(word_emb.dtype), 0))
-  return tok, is_word | (is_img & img_mask[b, p, j])
+  # image token (p, j) of each slot as a one-hot matmul: every non-image slot points at some
+  # (p, j) too, so a gather's gradient would be a scatter-add with many colliding indices
+  onehot = jax.nn.one_hot(p * k + j, img_tok.shape[1] * k, dtype=img_tok.dtype) * \
+      is_img[..., None].astype(img_tok.dtype)
+  flat = img_tok.reshape(img_tok.shape[0], -1, img_tok.shape[-1])
+  img = jnp.einsum("blm,bmd->bld", onehot, flat, precision=jax.lax.Precision.HIGHEST)
+  img_ok = jnp.take_along_axis(img_mask.reshape(img_mask.shape[0], -1), p * k + j, axis=1)
+  tok = jnp.where(is_word[..., None], take_along(word_emb, item), img.astype(word_emb.dtype))
+  return tok, is_word | (is_img & img_ok)
 
 
 def take_along(x, idx):
@@ -214,7 +219,7 @@ class PolicyBase(nn.Module):
 
   def fuse_ee(self, tokens, ee, fusion):
     """tokens [..., K, F], ee [...] -> fusion(concat(tokens, ee_emb broadcast)) [..., K, E]."""
-    e = self.end_effector_encoder(ee).astype(tokens.dtype)
+    e = onehot_take(self.end_effector_encoder.embedding, ee).astype(tokens.dtype)
     e = jnp.broadcast_to(e[..., None, :], (*tokens.shape[:-1], 2))
     return fusion(jnp.concatenate([tokens, e], -1))
 

@@ -154,7 +154,12 @@ def test_grouped_sampler_gives_the_mixed_episodes(taskset, sampler):
   keys = jnp.stack([episode_key(n, "L1", 40 + i) for i, n in enumerate(names)])
   want = sampler(keys, tids)  # 5 envs: below GROUPED_MIN_BATCH, the mixed program
   got = R.make_sampler(taskset, grouped=True)(keys, tids)
-  for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got)):
-    assert a.dtype == b.dtype and a.shape == b.shape
+  # chunk=1: rotate's three envs in three calls of one (sim_source's fixed-size calls)
+  chunked = R.make_sampler(taskset, grouped=True, chunk=1)(keys, tids)
+  for a, b, c in zip(jax.tree.leaves(want), jax.tree.leaves(got), jax.tree.leaves(chunked)):
+    assert a.dtype == b.dtype == c.dtype and a.shape == b.shape == c.shape
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
   assert np.asarray(got.task_id).tolist() == np.asarray(tids).tolist()
+  with pytest.raises(ValueError, match="chunk"):
+    R.make_sampler(taskset, grouped=True, chunk=0)

@@ -145,7 +145,10 @@ class SimSource(schema.EpisodeSource):
                          include_oracle_goals=True)
       w = self.world
       qpos = jax.jit(jax.vmap(jax.vmap(functools.partial(world_qpos, w), (None, 0, 0))))
-      self._programs[k] = (ts, R.make_sampler(ts), roll, qpos)
+      # one sampler call per task and batch of an even task mix, and one compile per task
+      share = -(-self.capacity // len(names))
+      sampler = R.make_sampler(ts, chunk=1 << (share - 1).bit_length())
+      self._programs[k] = (ts, sampler, roll, qpos)
     return self._programs[k]
 
   # ------------------------------------------------------------------ the source interface

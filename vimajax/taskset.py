@@ -108,7 +108,7 @@ class TaskSet:
 GROUPED_MIN_BATCH = 256  # batches from this size sample task by task (`make_sampler`)
 
 
-def make_sampler(taskset: TaskSet, grouped: bool | None = None):
+def make_sampler(taskset: TaskSet, grouped: bool | None = None, chunk: int | None = None):
   """keys [B] (typed or raw uint32 [B, 2]), task_ids int [B] (host values) -> Episode [B].
 
   Mixed: jit(vmap(taskset.sample)). Under vmap the task switch becomes a select, so every env runs
@@ -116,7 +116,13 @@ def make_sampler(taskset: TaskSet, grouped: bool | None = None):
   own jit(vmap(sample)) (batch padded to a power of two, so few programs), then back into request
   order: the same episodes, bit for bit (tests/test_rollout.py); on the CPU 5.3x faster for 52
   envs of the 13 train tasks (0.21 -> 0.04 s), for more compiles (13 small programs vs one).
-  grouped None: grouped from GROUPED_MIN_BATCH envs (the GPU's batches), mixed below (tests)."""
+  grouped None: grouped from GROUPED_MIN_BATCH envs (the GPU's batches), mixed below (tests).
+  chunk: each task's envs go through its program in calls of exactly `chunk` envs (the last one
+  padded), so a run compiles each task's program once; None: one call per task, padded to the next
+  power of two, which compiles anew whenever a task's share of a batch crosses a power of two
+  (H100, 13 train tasks: 28 s of sampling per 2048-episode gen batch, nearly all compiles)."""
+  if chunk is not None and chunk < 1:
+    raise ValueError(f"chunk must be a positive number of envs, got {chunk}")
   mixed = jax.jit(jax.vmap(taskset.sample))
   if grouped is False or len(taskset.tasks) == 1:
     return mixed
@@ -130,11 +136,13 @@ def make_sampler(taskset: TaskSet, grouped: bool | None = None):
     branch = taskset.branch_of[np.asarray(task_ids)]
     parts, order = [], []
     for b in np.unique(branch):
-      idx = np.flatnonzero(branch == b)
-      size = 1 << int(len(idx) - 1).bit_length()
-      pad = np.concatenate([idx, np.repeat(idx[-1:], size - len(idx))])
-      parts.append(jax.tree.map(lambda x, m=len(idx): x[:m], own[int(b)](keys[pad])))
-      order.append(idx)
+      members = np.flatnonzero(branch == b)
+      step = chunk or 1 << int(len(members) - 1).bit_length()
+      for s in range(0, len(members), step):
+        idx = members[s:s + step]
+        pad = np.concatenate([idx, np.repeat(idx[-1:], step - len(idx))])
+        parts.append(jax.tree.map(lambda x, m=len(idx): x[:m], own[int(b)](keys[pad])))
+        order.append(idx)
     inverse = np.empty(n, np.int64)
     inverse[np.concatenate(order)] = np.arange(n)
     return jax.tree.map(lambda *xs: jnp.concatenate(xs)[inverse], *parts)
