@@ -86,6 +86,8 @@ def _report(row, cfg, name, ok, steps, ep, ey, throughput=None) -> None:
   if name:
     row("pick_place mean steps", float(steps.mean()), "steps", c)
   row(f"pick_place max steps{tag}", float(steps.max()), "steps", c)
+  row(f"pick_place p99 steps{tag}", float(np.quantile(steps, 0.99)), "steps", c)
+  row(f"pick_place share over 200 steps{tag}", 100.0 * float((steps > 200).mean()), "%", c)
   if name:
     row("pick_place p99 position error", 1000.0 * float(np.quantile(ep, 0.99)), "mm", c)
     row("pick_place p99 yaw error", float(np.degrees(np.quantile(ey, 0.99))), "deg", c)
