@@ -119,7 +119,7 @@ def run_group(level, names, *, seeds, num_envs, executor, world, log=print, queu
   from vimajax.sim_source import request_keys
   t0 = time.time()
   ts = R.TaskSet(names, level, bonus_steps=0, construction_limit=False)
-  sampler = R.make_sampler(ts)
+  sampler = R.make_sampler(ts, chunk=R.SAMPLER_CHUNK)  # one compile per task, whatever the mix
   eps, tasks, attempts, resampled = _sample(ts, sampler, level, names, seeds, num_envs)
   t_sample = time.time() - t0
   all_keys = request_keys([(t, int(a), ORACLE_SEED) for t, a in zip(tasks, attempts)], level)

@@ -68,4 +68,4 @@ def _level_sampler(level: str, tasks: tuple[str, ...] | None, variant: str | Non
   """(TaskSet, variant notes, jitted sampler) of a level, kept so that repeated runs of a level
   (several checkpoints, tests) reuse the traced and compiled sampler."""
   ts, notes = level_taskset(level, tasks, variant)
-  return ts, notes, ro.make_sampler(ts)
+  return ts, notes, ro.make_sampler(ts, chunk=ro.SAMPLER_CHUNK)  # one compile per task (retries vary)

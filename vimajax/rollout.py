@@ -44,7 +44,7 @@ from flax import struct
 from vimajax.executors import (  # noqa: F401
     KinematicExecutor, PhysicsExecutor, _where, prepared_executor)
 from vimajax.policy import Obs, Policy, PromptObs
-from vimajax.taskset import GROUPED_MIN_BATCH, TaskSet, make_sampler  # noqa: F401
+from vimajax.taskset import GROUPED_MIN_BATCH, SAMPLER_CHUNK, TaskSet, make_sampler  # noqa: F401
 from vimajax.tasks import TaskError
 from vimajax.tasks import base
 from vimajax.tasks.base import Action, Episode, TASK_NAMES  # noqa: F401

@@ -106,6 +106,7 @@ class TaskSet:
 
 
 GROUPED_MIN_BATCH = 256  # batches from this size sample task by task (`make_sampler`)
+SAMPLER_CHUNK = 256  # envs per call of a task's sampler for callers whose task mix varies per batch
 
 
 def make_sampler(taskset: TaskSet, grouped: bool | None = None, chunk: int | None = None):
