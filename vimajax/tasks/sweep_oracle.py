@@ -11,7 +11,8 @@ import jax.numpy as jnp
 
 from vimajax.tasks import base
 from vimajax.tasks.sweep_geometry import all_in_zone, any_in_box, grow
-from vimajax.tasks.sweep_push import kinematic_push, push_action, push_hits
+from vimajax.tasks.sweep_push import (footprint_reach, kinematic_push, push_action, push_direction,
+                                      push_hits)
 from vimajax.tasks.sweeps import SWEPT, line_box, zone_box
 
 
@@ -31,12 +32,18 @@ def push_is_clean(episode, obj_pos, obj_quat, slot, target, pending_slots, num_s
   also end at least that far (centre to centre, xy) from every other movable object: the model
   does not push blocks with blocks, and in physics a block driven into one already placed shoves
   it on (task 12 lost 1.8% of its episodes to a placed block shoved onto the line). With `margin`
-  > 0 the line and the zone (for distractors) are grown by that much in these tests. bool []."""
+  > 0 the line and the zone (for distractors) are grown by that much in these tests. The model's
+  corridor uses each block's turned footprint (`footprint_reach`, up to 2.12 cm across the push
+  at 45 deg), not the unturned 1.5 cm: in physics (H100, MJX-Warp, task 13 L4 attempt 935) the
+  blade clipped a turned pending block 4.4 cm beside the push line and dragged it onto the line.
+  bool []."""
   movable = episode.layout.active & ~episode.layout.fixed
-  hits = push_hits(obj_pos, movable, obj_pos[slot, :2], target)
+  start = obj_pos[slot, :2]
+  reach = footprint_reach(obj_quat, push_direction(start, target))
+  hits = push_hits(obj_pos, movable, start, target, reach)
   slots = jnp.arange(movable.shape[0])
   carries = jnp.any(hits & pending_slots & (slots != slot))
-  traj = kinematic_push(obj_pos, movable, obj_pos[slot, :2], target, num_sub)  # [T, S, 3]
+  traj = kinematic_push(obj_pos, movable, start, target, num_sub, reach)  # [T, S, 3]
   act = episode.layout.active
   line = grow(line_box(episode), margin)
   zone = zone_box(episode)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from vimajax.tasks.sweep_geometry import BLOCK_HALF, WS_HIGH, WS_LOW
+from vimajax.tasks.sweep_geometry import BLOCK_HALF, WS_HIGH, WS_LOW, quat_rotate
 
 PUSH_BACKOFF = 0.02  # start 2 cm behind pose0
 PUSH_SHORT = 0.05  # stop 5 cm short of pose1
@@ -24,36 +24,52 @@ def push_action(start_xy, target_xy):
   return clip(start_xy), ident, clip(target_xy), ident
 
 
-def _corridor(obj_pos, movable, pose0_xy, pose1_xy):
+def push_direction(pose0_xy, pose1_xy):
+  """Unit xy direction [2] of the push from pose0 to pose1."""
   d = pose1_xy - pose0_xy
-  d = d / jnp.maximum(jnp.linalg.norm(d), 1e-9)
+  return d / jnp.maximum(jnp.linalg.norm(d), 1e-9)
+
+
+def footprint_reach(obj_quat, direction):
+  """Half extent [S] of each block's square footprint along `direction` [2] (unit, world xy):
+  BLOCK_HALF * (|cos| + |sin|) of its yaw relative to it, 1.5 cm unturned, 2.12 cm at 45 deg
+  (the same across the push, the footprint being square). obj_quat [S, 4] (w, x, y, z)."""
+  axes = quat_rotate(obj_quat[:, None, :], jnp.eye(3, dtype=jnp.float32)[:2])  # [S, 2, 3]
+  return BLOCK_HALF * jnp.abs(axes[..., :2] @ direction).sum(-1)
+
+
+def _corridor(obj_pos, movable, pose0_xy, pose1_xy, reach=BLOCK_HALF):
+  d = push_direction(pose0_xy, pose1_xy)
   n = jnp.stack([-d[1], d[0]])
   a = pose0_xy - PUSH_BACKOFF * d
   b = pose1_xy - PUSH_SHORT * d
   length = jnp.maximum((b - a) @ d, 0.0)
   rel = obj_pos[:, :2] - a
   s, lat = rel @ d, rel @ n
-  hit = movable & (jnp.abs(lat) < BLADE_HALF_WIDTH + BLOCK_HALF) & (s > -BLOCK_HALF)
-  hit &= s < length + BLADE_HALF_THICK + BLOCK_HALF  # beyond the blade's end: untouched
+  hit = movable & (jnp.abs(lat) < BLADE_HALF_WIDTH + reach) & (s > -reach)
+  hit &= s < length + BLADE_HALF_THICK + reach  # beyond the blade's end: untouched
   return d, n, a, length, s, lat, hit
 
 
-def push_hits(obj_pos, movable, pose0_xy, pose1_xy):
-  """bool [S]: blocks the kinematic push model would carry (see `kinematic_push`)."""
-  return _corridor(obj_pos, movable, pose0_xy, pose1_xy)[-1]
+def push_hits(obj_pos, movable, pose0_xy, pose1_xy, reach=BLOCK_HALF):
+  """bool [S]: blocks the kinematic push model would carry (see `kinematic_push`); `reach`
+  (scalar or [S]) is each block's half extent across the push (default: unturned)."""
+  return _corridor(obj_pos, movable, pose0_xy, pose1_xy, reach)[-1]
 
 
-def kinematic_push(obj_pos, movable, pose0_xy, pose1_xy, num_sub: int = 16):
+def kinematic_push(obj_pos, movable, pose0_xy, pose1_xy, num_sub: int = 16, reach=BLOCK_HALF):
   """Kinematic push model (tests only, no physics).
 
   The blade runs straight from pose0 - 0.02 d to pose1 - 0.05 d (1.6). A movable block whose centre
   lies in the swept corridor (|lateral offset| < blade half width + block half size, between the
   blade's start and end) is carried in front of the blade; several carried blocks queue up one
   block length apart in their original order along d. Blocks keep their yaw and never move
-  sideways; a carried block does not push blocks outside the blade's corridor.
+  sideways; a carried block does not push blocks outside the blade's corridor. `reach` (scalar
+  or [S], default unturned BLOCK_HALF) is each block's half extent across the push in the
+  corridor test (`footprint_reach` for turned blocks).
   Returns the positions at `num_sub` evenly spaced blade positions: [num_sub, S, 3] (last = final).
   """
-  d, n, a, length, s, lat, hit = _corridor(obj_pos, movable, pose0_xy, pose1_xy)
+  d, n, a, length, s, lat, hit = _corridor(obj_pos, movable, pose0_xy, pose1_xy, reach)
   front = BLADE_HALF_THICK + BLOCK_HALF
   order = jnp.where(hit, s, jnp.inf)
   rank = (order[None, :] < order[:, None]).sum(-1)  # how many carried blocks are behind

@@ -18,7 +18,10 @@ physics a later push shoved a placed block on (CPU, MJX-Warp: 49 of 160 episodes
 13 of 240 with these targets) or carried a parked one in. With the previous oracle (4 targets per phase,
 no clearance) the H100 measured 93.7% (63 failures); with these targets 95.5% (45 failures; the CPU
 did not reproduce them, 240 of 240 succeeded). 44 of the 45 were the turn onto a block just pushed
-(`push_start`), so pose0 now lies up to 2 cm behind the block centre (not yet run on a GPU).
+(`push_start`), so pose0 now lies up to 2 cm behind the block centre (not yet run on a GPU). The
+45th (attempt 935) was a turned pending block 4.4 cm beside the push line, clipped and dragged
+onto the line: clean pushes now use turned footprints (`sweep_push.footprint_reach`), and the
+replayed step-1 state of that miss now gets the target (0.37, -0.234), not (0.37, -0.194).
 """
 from __future__ import annotations
 
@@ -28,7 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from vimajax.layout import SPATULA
-from vimajax.tasks import base, sweep_oracle, sweeps
+from vimajax.tasks import base, sweep_oracle, sweep_push, sweeps
 
 NAME = "sweep_without_touching"
 EE = SPATULA
@@ -77,21 +80,22 @@ LINE_MARGIN = 0.03
 START_BACKOFFS = (0.02, 0.015, 0.01, 0.005, 0.0)
 
 
-def push_start(episode, obj_pos, slot, target):
+def push_start(episode, obj_pos, obj_quat, slot, target):
   """pose0 [2] of the push of block `slot` to `target` [2]: the block centre moved back along
   the push by the largest START_BACKOFFS entry that stays in the workspace and leaves the set of
-  blocks the kinematic push model carries (`sweeps.push_hits`) unchanged."""
+  blocks the kinematic push model carries (`sweeps.push_hits`, with the turned footprints of
+  `sweep_push.footprint_reach` as in `sweep_oracle.push_is_clean`) unchanged."""
   movable = episode.layout.active & ~episode.layout.fixed
   centre = obj_pos[slot, :2]
-  d = target - centre
-  d = d / jnp.maximum(jnp.linalg.norm(d), 1e-9)
-  hits = sweeps.push_hits(obj_pos, movable, centre, target)
+  d = sweep_push.push_direction(centre, target)
+  reach = sweep_push.footprint_reach(obj_quat, d)
+  hits = sweeps.push_hits(obj_pos, movable, centre, target, reach)
   backoffs = jnp.asarray(START_BACKOFFS, jnp.float32)
 
   def usable(k):
     p = centre - k * d
     inside = jnp.all(p >= jnp.asarray(sweeps.WS_LOW)) & jnp.all(p <= jnp.asarray(sweeps.WS_HIGH))
-    return inside & jnp.all(sweeps.push_hits(obj_pos, movable, p, target) == hits)
+    return inside & jnp.all(sweeps.push_hits(obj_pos, movable, p, target, reach) == hits)
 
   ok = jax.vmap(usable)(backoffs) | (backoffs == 0.0)
   return centre - backoffs[jnp.argmax(ok)] * d
@@ -102,7 +106,7 @@ def oracle(key, episode, state, obj_pos, obj_quat) -> base.Action:
   del key
   s, t = sweep_oracle.choose_push(episode, state, obj_pos, obj_quat, sweeps.phase_candidates_13,
                                   True, CLEARANCE, LINE_MARGIN)
-  return sweep_oracle.to_action(push_start(episode, obj_pos, s, t), t)
+  return sweep_oracle.to_action(push_start(episode, obj_pos, obj_quat, s, t), t)
 
 
 oracle_vima = sweep_oracle.make_oracle(_candidates, False)  # VIMA's: the first pending goal's block
