@@ -5,9 +5,10 @@
 #
 # The wheels are unpacked into one site tree, Warp's examples, tests and warp-clang.so are
 # dropped (warp-clang only compiles CPU kernels; Warp loads it only if present), and the tree is
-# compressed with xz (warp.so: 110 MiB as deflated in the wheel, 74 MiB as xz). Left out: grain,
-# array_record, tensorboardX, portpicker and websockets (training's input pipeline and
-# logging, and the viewer's server); the `train` stage still needs the full .whl set.
+# compressed with xz (warp.so: 110 MiB as deflated in the wheel, 74 MiB as xz). Training's
+# input pipeline and logging (grain, array_record, portpicker, tensorboardX) and websockets are
+# in too: the `eval` stage's agent part writes a random-init run through train_lib (2026-12-15,
+# session 13: it failed on the H100 for want of grain, then portpicker).
 #
 # Output: .whl-pL0/ (the first ~50 MB) and .whl-pL1/ (the rest, the pyopengl and glfw wheels,
 # a sha256 and install-lean.sh); .gitignore's /.whl-p*/ covers both.
@@ -17,7 +18,7 @@
 #       carry=[".whl-pL1", "cache/minilm"])
 set -euo pipefail
 keep="mujoco- mujoco_mjx- trimesh- shapely- mapbox_earcut- mink- qpsolvers- daqp- zarr- numcodecs-
-  donfig- google_crc32c- ml_collections-"
+  donfig- google_crc32c- ml_collections- grain- array_record- portpicker- tensorboardx- websockets-"
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 mkdir -p "$work/site"
