@@ -103,10 +103,13 @@ def to_action(start_xy, target_xy) -> base.Action:
 
 
 def make_oracle(candidates, avoid_collateral: bool = True, clearance: float = 0.0,
-                margin: float = 0.0):
-  """A sweep task's oracle: candidates(episode) -> candidates_fn of `choose_push`."""
+                margin: float = 0.0, start=None):
+  """A sweep task's oracle: candidates(episode) -> candidates_fn of `choose_push`.
+  start(episode, obj_pos, obj_quat, slot, target) -> pose0 xy [2]; None: the block centre (VIMA)."""
   def oracle(key, episode, state, obj_pos, obj_quat) -> base.Action:
+    del key
     s, t = choose_push(episode, state, obj_pos, obj_quat, candidates(episode), avoid_collateral,
                        clearance, margin)
-    return to_action(obj_pos[s, :2], t)
+    pose0 = obj_pos[s, :2] if start is None else start(episode, obj_pos, obj_quat, s, t)
+    return to_action(pose0, t)
   return oracle

@@ -101,12 +101,7 @@ def push_start(episode, obj_pos, obj_quat, slot, target):
   return centre - backoffs[jnp.argmax(ok)] * d
 
 
-def oracle(key, episode, state, obj_pos, obj_quat) -> base.Action:
-  """The registry oracle: `sweep_oracle.choose_push` (clean pushes, see above) from `push_start`."""
-  del key
-  s, t = sweep_oracle.choose_push(episode, state, obj_pos, obj_quat, sweeps.phase_candidates_13,
-                                  True, CLEARANCE, LINE_MARGIN)
-  return sweep_oracle.to_action(push_start(episode, obj_pos, obj_quat, s, t), t)
+oracle = sweep_oracle.make_oracle(_candidates, True, CLEARANCE, LINE_MARGIN, start=push_start)
 
 
 oracle_vima = sweep_oracle.make_oracle(_candidates, False)  # VIMA's: the first pending goal's block
