@@ -156,6 +156,9 @@ def bench_size(size, args, root, budget_s, log=print) -> dict:
     make_s.append(next(it)[1]["make_s"])
     n_got += 1
   pipe_s = (time.perf_counter() - t1) / n_got
+  t_close = time.perf_counter()
+  n_stopped = ip.close_batches(it)
+  log(f"{size}: pipeline closed ({n_stopped} workers) in {time.perf_counter() - t_close:.1f} s", flush=True)
   del it
   step_s = timed[0]["step_s"]  # the pipeline's headroom is against the first variant
   leaves = jax.tree_util.tree_leaves_with_path(box["state"].params)  # the first state was donated

@@ -205,6 +205,25 @@ def test_pipeline_batches_and_resumed_order(dataset):
 
 
 # ----------------------------------------------------------------------------- augmentation
+def test_close_batches_stops_workers_with_batches_in_flight(dataset):
+  """A halted run's iterator (workers still making batches) closes at once, all workers gone."""
+  import multiprocessing
+
+  import models
+  from absl import flags as absl_flags
+  if not absl_flags.FLAGS.is_parsed():  # grain's worker processes read absl flags
+    absl_flags.FLAGS.mark_as_parsed()
+  c = tiny_config(dataset)
+  spec = ip.make_spec(c, models.get_config(**c.model.to_dict()))
+  it = ip.train_batches(dataset, np.arange(8), spec, 0, 50, num_workers=2, num_threads=1,
+                        prefetch=2)
+  b, info = next(it)
+  assert info["step"] == 0 and b.actions.shape[0] == 8
+  assert ip.close_batches(it) == 2
+  assert not [p for p in multiprocessing.active_children() if p.name.startswith("grain-")]
+  assert ip.close_batches(iter([])) == 0  # nothing to stop: a plain iterator
+
+
 def test_augmentation_statistics(dataset):
   import models
   from vimajax.data import open_dataset

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import multiprocessing
 import time
 
 import grain
@@ -315,6 +316,34 @@ def eval_batches(root, val_ids, spec: PipelineSpec, max_batches: int = 0, num_th
                    max_batches)
   maker = BatchMaker(root, plan, spec, False, process_index, process_count)
   return _iterate(grain.MapDataset.range(0, len(plan)).map(maker), 0, num_threads, num_threads)
+
+
+def close_batches(it, grace_s: float = 5.0) -> int:
+  """Ends an iterator of `train_batches` before its last batch; returns how many workers it stopped.
+
+  grain's own close (on `del` or at exit) stops its worker processes one after the other and gives
+  each 25 s to finish the batches it has in flight. On the H200 host (12 workers, 128-trajectory
+  batches) that took over 140 s. Here every grain worker of this process is terminated at once,
+  given `grace_s` in all, then killed; grain's close then finds them gone and frees the shared
+  memory of the batches still queued.
+  """
+  workers = [p for p in multiprocessing.active_children() if _is_grain_worker(p)]
+  for p in workers:
+    p.terminate()
+  deadline = time.monotonic() + grace_s
+  for p in workers:
+    p.join(max(0.0, deadline - time.monotonic()))
+    if p.is_alive():
+      p.kill()
+      p.join(1.0)
+  close = getattr(it, "close", None)
+  if close is not None:
+    close()
+  return len(workers)
+
+
+def _is_grain_worker(process) -> bool:
+  return process.name.startswith("grain-")  # grain 0.2.18: "grain-process-prefetch-..."
 
 
 def _iterate(ds, num_workers, num_threads, prefetch):

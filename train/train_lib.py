@@ -285,6 +285,7 @@ def train_and_evaluate(config, workdir: str | Path, log=print) -> dict:
     if out_of_time:
       log(f"train: stopping after step {step}: max_train_seconds={config.max_train_seconds:g} spent")
       break
+  input_pipeline.close_batches(it)  # a halt or time stop leaves workers with batches in flight
   bar.close()
   ckpt.close()
   png = writer.plot()
