@@ -34,8 +34,12 @@ checked to be equal across variants (RuntimeError otherwise): MFU differences ar
 
 Profile (`--profile DIR`): after its timed loop each variant runs `--profile-steps` more steps
 under jax.profiler.trace (DIR/<size>-<variant>/.../perfetto_trace.json.gz) and prints the device
-busy time per step, its GEMM share and the top kernel groups (benchmarks.kernel_profile). These
-steps are not part of the timing.
+busy time per step, its GEMM share and the top kernel groups (benchmarks.kernel_profile), then
+each kernel joined with its HLO instruction in the profiled executable: the top non-GEMM ones
+with their JAX op path and source line, and the non-GEMM time rolled up by category (dropout,
+layer norm, attention, loss, LM, object encoder, ...), module path, source line and primitive
+(DIR/<size>-<variant>/kernel_attribution.json has every row; hlo.txt.gz the HLO). These steps
+are not part of the timing.
 
 Budget: sizes run in the order given (biggest first by default, so the 200M row comes first),
 each with every dropout variant; each (size, variant) timed loop stops after `--iters` steps or
@@ -49,6 +53,7 @@ from __future__ import annotations
 import argparse
 import collections
 import functools
+import gzip
 import math
 import os
 import re
@@ -373,6 +378,17 @@ def frozen_lm_stopper(params, n_trainable: int = 2):
   return stop
 
 
+def profile_report(trace: str, hlo_text: str, steps: int, out_dir: str) -> str:
+  """The kernel attribution of a profiled step (benchmarks.kernel_profile.profile_attribution);
+  writes out_dir/kernel_attribution.json (every instruction's row and the roll-ups) and
+  out_dir/hlo.txt.gz (the profiled executable's HLO, to join again offline)."""
+  from benchmarks import kernel_profile as kp
+  with gzip.open(os.path.join(out_dir, "hlo.txt.gz"), "wt") as f:
+    f.write(hlo_text)
+  return kp.profile_attribution(trace, hlo_text, steps,
+                                os.path.join(out_dir, "kernel_attribution.json"))
+
+
 def bench_variant(model, params, batch, variant, args, by_module, budget, label="") -> dict:
   """Traces, compiles and times one fwd+bwd step with dropout `variant`; budget() -> the timed
   loop's seconds (asked after the compile; 0: just the minimum iterations). With --profile, then
@@ -403,6 +419,8 @@ def bench_variant(model, params, batch, variant, args, by_module, budget, label=
       print(f"{label}: trace {trace}", flush=True)
       if trace:
         print(kp.format_summary(kp.kernel_times(trace), args.profile_steps), flush=True)
+        print(profile_report(trace, compiled.as_text(), args.profile_steps,
+                             os.path.join(args.profile, label or variant)), flush=True)
     except Exception as e:  # noqa: BLE001
       print(f"{label}: profile failed ({type(e).__name__}: {e})", flush=True)
   return dict(dropout=variant, step_s=step_s, compile_s=compile_s, flops=flops,

@@ -16,6 +16,12 @@ with a valid key in its past gives exactly the released code's result (its -1e4 
 float32.min padding fill underflow to 0 just the same), while a query whose whole past is masked
 falls back onto its masked past instead of the future: causality holds exactly.
 
+Attention (`attention`, every module's last field): "softmax" (default) is `attend`'s explicit
+einsum + float32 softmax; "xla" / "cudnn" call `jax.nn.dot_product_attention` with the same bias
+(implementation None: XLA's own on any backend; "cudnn": cuDNN's fused kernel, GPU only, bf16/f16,
+the bias in that dtype). The fused call has no dropout on the attention weights, so SABlock's
+`attn_drop` must be off for it: deterministic calls or dropout 0 (ValueError otherwise).
+
 KV cache (incremental decoding, §8 [D]): `init_cache` precomputes the prompt K/V of every layer
 and allocates `S` history slots; `decode` appends new tokens at `cache["index"]`.
 Cache pytree: {"prompt_k"/"prompt_v": [N_L, B, L_p, h, d], "prompt_mask": [B, L_p],
@@ -30,6 +36,13 @@ from flax import linen as nn
 NEG_MASKED = -1e30
 NEG_FUTURE = float(jnp.finfo(jnp.float32).min)
 _init = nn.initializers.normal(0.02)
+ATTENTION = ("softmax", "xla", "cudnn")
+
+
+def check_attention(attention: str) -> str:
+  if attention not in ATTENTION:
+    raise ValueError(f"unknown attention {attention!r}; choose from {list(ATTENTION)}")
+  return attention
 
 
 def onehot_take(table, idx):
@@ -52,8 +65,24 @@ def attention_bias(q_idx, k_idx, key_mask, causal: bool):
   return bias.astype(jnp.float32)
 
 
-def attend(q, k, v, bias, dropout=None, deterministic=True):
+def fused_attend(q, k, v, bias, attention: str):
+  """`attend` without dropout through jax.nn.dot_product_attention ("xla" or "cudnn"). Same
+  float32 scores + bias and softmax, probabilities cast to v's dtype; cuDNN takes the bias in the
+  compute dtype, clipped to its finite minimum so future keys stay below masked ones."""
+  if attention == "cudnn":
+    bias = jnp.maximum(bias, jnp.finfo(q.dtype).min).astype(q.dtype)
+  out = jax.nn.dot_product_attention(q, k, v, bias=bias,
+                                     implementation="cudnn" if attention == "cudnn" else None)
+  return out.reshape(*out.shape[:2], -1)
+
+
+def attend(q, k, v, bias, dropout=None, deterministic=True, attention="softmax"):
   """q [B, Lq, h, d], k/v [B, Lk, h, d], bias [B, 1, Lq, Lk] -> [B, Lq, h*d]."""
+  if attention != "softmax":
+    if dropout is not None and dropout.rate > 0 and not deterministic:
+      raise ValueError(f"attention={attention!r} has no attention-weight dropout: use "
+                       f"'softmax', deterministic=True or dropout 0 (got {dropout.rate})")
+    return fused_attend(q, k, v, bias, attention)
   d = q.shape[-1]
   s = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32) / jnp.sqrt(
       jnp.float32(d))
@@ -68,6 +97,7 @@ class XAttention(nn.Module):
   embed_dim: int
   heads: int
   dtype: jnp.dtype = jnp.float32
+  attention: str = "softmax"  # one of ATTENTION
 
   def setup(self):
     e, dt = self.embed_dim, self.dtype
@@ -89,7 +119,7 @@ class XAttention(nn.Module):
 
   def __call__(self, x, k, v, prompt_bias):
     q = self.query(self.layernorm(x)).reshape(*x.shape[:2], self.heads, -1)
-    a = self.attention_out(attend(q, k, v, prompt_bias)) + x
+    a = self.attention_out(attend(q, k, v, prompt_bias, attention=self.attention)) + x
     return a + self.linear2(nn.gelu(self.linear1(self.ln(a)), approximate=False) *
                             self.gated_layer(a))
 
@@ -99,6 +129,7 @@ class SABlock(nn.Module):
   heads: int
   dropout: float = 0.1
   dtype: jnp.dtype = jnp.float32
+  attention: str = "softmax"  # one of ATTENTION
 
   def setup(self):
     e, dt = self.embed_dim, self.dtype
@@ -119,8 +150,8 @@ class SABlock(nn.Module):
     return q.reshape(shape), k.reshape(shape), v.reshape(shape)
 
   def finish(self, x, q, k, v, bias, deterministic):
-    a = self.resid_drop(self.c_proj(attend(q, k, v, bias, self.attn_drop, deterministic)),
-                        deterministic=deterministic)
+    a = self.resid_drop(self.c_proj(attend(q, k, v, bias, self.attn_drop, deterministic,
+                                           self.attention)), deterministic=deterministic)
     n = self.ln_1(x + a)
     f = self.mlp_proj(nn.gelu(self.c_fc(n), approximate=False) * self.gated_layer(n))
     return self.ln_2(n + self.mlp_drop(f, deterministic=deterministic))
@@ -141,13 +172,18 @@ class XAttnGPT(nn.Module):
   n_positions: int = 512
   n_prompt_positions: int = 256
   dtype: jnp.dtype = jnp.float32
+  attention: str = "softmax"  # one of ATTENTION
+
+  def __post_init__(self):
+    check_attention(self.attention)
+    super().__post_init__()
 
   def setup(self):
-    e, dt = self.embed_dim, self.dtype
+    e, dt, att = self.embed_dim, self.dtype, self.attention
     self.positions_embed = nn.Embed(self.n_positions, e, embedding_init=_init)
     self.xattn_positions_embed = nn.Embed(self.n_prompt_positions, e, embedding_init=_init)
-    self.xattns = [XAttention(e, self.xattn_heads, dt) for _ in range(self.n_layers)]
-    self.h = [SABlock(e, self.sattn_heads, self.dropout, dt) for _ in range(self.n_layers)]
+    self.xattns = [XAttention(e, self.xattn_heads, dt, att) for _ in range(self.n_layers)]
+    self.h = [SABlock(e, self.sattn_heads, self.dropout, dt, att) for _ in range(self.n_layers)]
     self.drop = nn.Dropout(self.dropout)
 
   def prompt_features(self, prompt, prompt_pos):
@@ -219,6 +255,11 @@ class GPTStack(nn.Module):
   dropout: float = 0.1
   n_positions: int = 512
   dtype: jnp.dtype = jnp.float32
+  attention: str = "softmax"  # one of ATTENTION
+
+  def __post_init__(self):
+    check_attention(self.attention)
+    super().__post_init__()
 
   @nn.compact
   def __call__(self, x, mask, pos, deterministic=True):
@@ -230,6 +271,6 @@ class GPTStack(nn.Module):
     x = x + onehot_take(table, pos)
     x = nn.Dropout(self.dropout)(x.astype(self.dtype), deterministic=deterministic)
     for i in range(self.n_layers):
-      x = SABlock(self.embed_dim, self.heads, self.dropout, self.dtype, name=f"h_{i}")(
-          x, bias, deterministic)
+      x = SABlock(self.embed_dim, self.heads, self.dropout, self.dtype, self.attention,
+                  name=f"h_{i}")(x, bias, deterministic)
     return x

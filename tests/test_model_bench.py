@@ -8,10 +8,12 @@ import types
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 from flax import linen as nn
 
 from benchmarks import model as bm
+from models import controller
 
 pytestmark = pytest.mark.timeout(900)
 
@@ -109,3 +111,66 @@ def test_model_benchmark_end_to_end_tiny(tmp_path):
 def test_model_benchmark_rejects_unknown_size():
   with pytest.raises(SystemExit):
     bm.main(["--sizes", "3M"])
+
+
+# ----------------------------------------------------------------------------- attention A/B
+
+def _controller_inputs(e=16, length=7, lp=5, seed=4):
+  rng = np.random.default_rng(seed)
+  x = jnp.asarray(rng.normal(size=(2, length, e)), jnp.float32)
+  prompt = jnp.asarray(rng.normal(size=(2, lp, e)), jnp.float32)
+  mask = jnp.asarray(rng.random((2, length)) > 0.3).at[:, 0].set(False)  # query 0: past masked
+  pmask = jnp.asarray(rng.random((2, lp)) > 0.3).at[:, 0].set(True)
+  pos = jnp.asarray(rng.integers(0, 10, (2, length)))
+  return x, mask, pos, prompt, pmask
+
+
+@pytest.mark.parametrize("dtype,tol", [(jnp.float32, 1e-5), (jnp.bfloat16, 1e-2)])
+def test_xla_attention_matches_softmax_outputs_and_grads(dtype, tol):
+  x, mask, pos, prompt, pmask = _controller_inputs()
+  mods = {a: controller.XAttnGPT(16, 2, 2, 2, dtype=dtype, attention=a) for a in ("softmax", "xla")}
+  params = mods["softmax"].init(jax.random.key(0), x, mask, pos, prompt, pmask)
+
+  def loss(p, x, attention):
+    out = mods[attention].apply(p, x, mask, pos, prompt, pmask).astype(jnp.float32)
+    return jnp.sum(jnp.sin(out)), out
+
+  grads = {a: jax.grad(loss, argnums=(0, 1), has_aux=True)(params, x, a) for a in mods}
+  (g_ref, out_ref), (g_xla, out_xla) = grads["softmax"], grads["xla"]
+  assert np.isfinite(np.asarray(out_xla)).all()
+  np.testing.assert_allclose(np.asarray(out_xla), np.asarray(out_ref), atol=tol, rtol=tol)
+  for a, b in zip(jax.tree.leaves(g_xla), jax.tree.leaves(g_ref)):
+    scale = float(np.abs(np.asarray(b)).max()) + 1e-6
+    np.testing.assert_allclose(np.asarray(a) / scale, np.asarray(b) / scale, atol=tol)
+
+
+def test_xla_attention_decode_and_gpt_stack_match_softmax():
+  x, mask, pos, prompt, pmask = _controller_inputs()
+  ref, xla = (controller.XAttnGPT(16, 1, 2, 2, attention=a) for a in ("softmax", "xla"))
+  params = ref.init(jax.random.key(0), x, mask, pos, prompt, pmask)
+
+  def decode(mod):
+    cache = mod.apply(params, prompt, pmask, 8, method=mod.init_cache)
+    out, _ = mod.apply(params, x[:, :3], mask[:, :3], pos[:, :3], cache, method=mod.decode)
+    return np.asarray(out)
+
+  np.testing.assert_allclose(decode(xla), decode(ref), atol=2e-5)
+  g_ref, g_xla = (controller.GPTStack(16, 2, 2, attention=a) for a in ("softmax", "xla"))
+  p = g_ref.init(jax.random.key(1), x, mask, pos)
+  np.testing.assert_allclose(np.asarray(g_xla.apply(p, x, mask, pos)),
+                             np.asarray(g_ref.apply(p, x, mask, pos)), atol=2e-5)
+
+
+def test_attention_option_errors():
+  with pytest.raises(ValueError, match=r"'flash'.*\['softmax', 'xla', 'cudnn'\]"):
+    controller.XAttnGPT(16, 1, 2, 2, attention="flash")
+  with pytest.raises(ValueError, match="flash"):
+    controller.GPTStack(16, 1, 2, attention="flash")
+  x, mask, pos, _, _ = _controller_inputs()
+  mod = controller.GPTStack(16, 1, 2, dropout=0.1, attention="xla")
+  p = mod.init(jax.random.key(0), x, mask, pos)
+  mod.apply(p, x, mask, pos, deterministic=True)  # no dropout: fine
+  with pytest.raises(ValueError, match="no attention-weight dropout"):
+    mod.apply(p, x, mask, pos, deterministic=False, rngs={"dropout": jax.random.key(1)})
+  no_drop = controller.GPTStack(16, 1, 2, dropout=0.0, attention="xla")
+  no_drop.apply(p, x, mask, pos, deterministic=False, rngs={"dropout": jax.random.key(1)})

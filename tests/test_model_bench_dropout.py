@@ -4,6 +4,7 @@
 CPU, tiny widths: the model benchmark runs the 2M policy at batch 2 with the quick widths and the
 tiny LM; the resume test is test_train's resume recipe with prng_impl="rbg"."""
 import csv
+import re
 import json
 
 import jax
@@ -116,6 +117,10 @@ def test_model_benchmark_variants_end_to_end(tmp_path, capsys):
   assert "step time vs dropout=rbg: off " in text
   assert text.count("no device streams") == 2  # --profile ran after each variant (CPU: no GPU)
   assert (tmp_path / "prof" / "2M-rbg").is_dir() and (tmp_path / "prof" / "2M-off").is_dir()
+  assert text.count("attribution (host ops):") == 2  # CPU: joined over the XLA CPU thunks
+  for v in ("rbg", "off"):
+    saved = json.loads((tmp_path / "prof" / f"2M-{v}" / "kernel_attribution.json").read_text())
+    assert saved["rows"] and (tmp_path / "prof" / f"2M-{v}" / "hlo.txt.gz").is_file()
 
 
 def test_model_benchmark_budget_skips_later_variants(tmp_path, capsys):
@@ -197,3 +202,148 @@ def test_profile_steps_writes_a_trace_on_cpu(tmp_path):
   trace = kp.profile_steps(lambda: f(x), 2, str(tmp_path / "prof"))
   assert trace and trace.endswith("perfetto_trace.json.gz")
   assert kp.kernel_times(trace)["streams"] == 0  # a CPU host has no device streams
+
+
+# ----------------------------------------------------------------------------- kernel attribution
+def _softmax_loss(w, x):
+  h = jax.nn.softmax(x @ w, axis=-1)
+  return jnp.sum(jnp.tanh(h) ** 2)
+
+
+def _compiled_softmax_grad():
+  w, x = jnp.ones((64, 64)), jnp.ones((32, 64))
+  return jax.jit(jax.value_and_grad(_softmax_loss)).trace(w, x).lower().compile(), (w, x)
+
+
+def test_parse_hlo_reads_names_opcodes_and_sources_of_a_real_module():
+  from benchmarks import kernel_profile as kp
+  compiled, _ = _compiled_softmax_grad()
+  hlo = kp.parse_hlo(compiled.as_text())
+  insts = hlo["instructions"]
+  assert hlo["module"].startswith("jit_") and insts
+  fusions = [i for i in insts.values() if i["opcode"] == "fusion"]
+  assert fusions and all(i["calls"] in hlo["computations"] for i in fusions)
+  # the ops carry _softmax_loss's two lines, tanh on the second. Not the lines themselves: the
+  # tests' persistent compilation cache keys programs without source locations, so a cached
+  # executable keeps the lines of the run that compiled it
+  here = [i for i in insts.values() if i["file"].endswith("test_model_bench_dropout.py")]
+  lines = {i["line"] for i in here if i["function"] == "_softmax_loss"}
+  assert len(lines) == 2 and max(lines) - min(lines) == 1
+  assert {i["line"] for i in here if i["op_name"].endswith("/tanh")} == {max(lines)}
+  assert any("tanh" in i["op_name"] for i in fusions)
+  assert any("transpose(" in i["op_name"] for i in insts.values())  # the backward is marked
+  assert any(i["has_dot"] for i in fusions) or any(i["opcode"] == "dot" for i in insts.values())
+  named = [i for i in fusions if i["op_name"]]
+  assert len(named) >= 0.8 * len(fusions)
+
+
+def test_parse_hlo_tables_and_inline_sources():
+  from benchmarks import kernel_profile as kp
+  text = "\n".join([
+      "HloModule jit_toy, is_scheduled=true", "", "FileNames", '1 "/w/models/controller.py"',
+      '2 "/v/site-packages/flax/linen/normalization.py"', "", "FunctionNames", '1 "attend"',
+      '2 "_normalize"', "", "FileLocations",
+      "1 {file_name_id=1 function_name_id=1 line=60 end_line=60 column=6 end_column=40}",
+      "2 {file_name_id=2 function_name_id=2 line=206 end_line=206 column=6 end_column=40}", "",
+      # XLA prints parent_frame_id one too high: frame 2's parent is frame 1, the root's is none
+      "StackFrames", "1 {file_location_id=1 parent_frame_id=1}",
+      "2 {file_location_id=2 parent_frame_id=2}", "",
+      "%fused_computation.3 (param_0.1: f32[4,8]) -> f32[4,8] {",
+      "  %param_0.1 = f32[4,8]{1,0} parameter(0)",
+      '  ROOT %exp.2 = f32[4,8]{1,0} exponential(%param_0.1), metadata={op_name="jit(toy)/jvp('
+      'M)/h_0/exp" stack_frame_id=2}', "}", "",
+      "ENTRY %main.9 (p.1: f32[4,8]) -> (f32[4,8], f32[4,8]) {",
+      '  %p.1 = f32[4,8]{1,0} parameter(0), metadata={op_name="p"}',
+      "  %loop_exponential_fusion.3 = f32[4,8]{1,0} fusion(%p.1), kind=kLoop, "
+      "calls=%fused_computation.3",
+      "  %copy.5 = f32[4,8]{0,1} copy(%loop_exponential_fusion.3)",
+      '  %cublas-gemm.1 = (f32[4,8]{1,0}, s8[0]{0}) custom-call(%p.1, %p.1), custom_call_target='
+      '"__cublas$gemm", metadata={op_name="jit(toy)/dot_general" source_file="/w/x.py" '
+      "source_line=7}",
+      "  ROOT %tuple.2 = (f32[4,8]{1,0}, f32[4,8]{0,1}) tuple(%loop_exponential_fusion.3, %copy.5)",
+      "}"])
+  insts = kp.parse_hlo(text)["instructions"]
+  fus = insts["loop_exponential_fusion.3"]  # no metadata: its root's, ran in flax called from
+  assert fus["op_name"] == "jit(toy)/jvp(M)/h_0/exp" and fus["function"] == "attend"  # attend
+  assert (fus["file"], fus["line"], fus["opcode"]) == ("/w/models/controller.py", 60, "fusion")
+  assert fus["leaf"] == "/v/site-packages/flax/linen/normalization.py:206 _normalize"
+  assert kp.short_source(fus, leaf=True) == (
+      "/w/models/controller.py:60 [flax/linen/normalization.py:206]")
+  assert insts["copy.5"]["inherited"] and insts["copy.5"]["line"] == 60  # from its producer
+  gemm = insts["cublas-gemm.1"]
+  assert gemm["target"] == "__cublas$gemm" and (gemm["file"], gemm["line"]) == ("/w/x.py", 7)
+  assert gemm["opcode"] == "custom-call" and insts["tuple.2"]["root"]
+
+
+def test_attribute_joins_kernels_by_hlo_op_or_sanitized_name():
+  from benchmarks import kernel_profile as kp
+  compiled, _ = _compiled_softmax_grad()
+  hlo = kp.parse_hlo(compiled.as_text())
+  named = [n for n, i in hlo["instructions"].items() if i["opcode"] == "fusion" and i["op_name"]
+           and not i["has_dot"]]
+  a, b = named[0], named[1]
+  module = hlo["module"]
+  ops = [(re.sub(r"[.\-]", "_", a), "", "", 300.0),  # GPU kernel named after its fusion
+         (re.sub(r"[.\-]", "_", a), "", "", 100.0),
+         ("some_kernel_of_b", b, module, 200.0),  # args.hlo_op
+         ("sm90_xmma_gemm_bf16bf16_bf16f32", "", "", 500.0),  # cuBLAS: no instruction
+         ("some_kernel_of_b", b, "jit_other_module", 60.0)]  # another module's op of that name
+  rows = kp.attribute(ops, hlo, steps=2)
+  by = {r["hlo"] or r["kernels"][0]: r for r in rows}
+  assert by[a]["ms_per_step"] == pytest.approx(0.2) and by[a]["count_per_step"] == 1
+  assert by[b]["ms_per_step"] == pytest.approx(0.1) and by[b]["op_name"]
+  assert by[b]["kernels"] == ["some_kernel_of_b"] and not by[b]["gemm"]
+  gemm = by["sm90_xmma_gemm_bf16bf16_bf16f32"]
+  assert gemm["hlo"] is None and gemm["gemm"] and gemm["op_name"] == ""
+  assert by["some_kernel_of_b"]["hlo"] is None  # not joined across modules
+  assert [r["ms_per_step"] for r in rows] == sorted((r["ms_per_step"] for r in rows), reverse=True)
+  text = kp.format_attribution(rows, "device")
+  assert "(device ops): 0.58 ms/step, non-GEMM 0.33 ms; 52% of the time matched" in text
+  assert "non-GEMM by category:" in text and "non-GEMM by source:" in text
+  assert "test_model_bench_dropout.py:" in text and "sm90_xmma" not in text.split("by category")[0]
+
+
+def test_op_name_shortening_and_categories():
+  from benchmarks import kernel_profile as kp
+  op = "jit(loss)/transpose(jvp(VIMAPolicy))/controller/h_0/h_0.finish/ln_1/add_any"
+  assert kp.short_op_name(op) == "bwd VIMAPolicy/controller/h_0/ln_1/add_any"
+  assert kp.module_path(op) == "bwd VIMAPolicy/controller/h_0"
+  fwd = "jit(loss)/jvp(VIMAPolicy)/VIMAPolicy.encode_prompt/obj_encoder/vit/blocks_0/add"
+  assert kp.short_op_name(fwd) == "VIMAPolicy/encode_prompt/obj_encoder/vit/blocks_0/add"
+  row = lambda op_name, function="": dict(op_name=op_name, function=function, hlo="x")
+  cases = {
+      "jit(loss)/jvp(VIMAPolicy)/controller/h_0/h_0.finish/resid_drop/jit(_bernoulli)/lt":
+      "dropout",
+      op: "layer norm",
+      "jit(loss)/jvp(VIMAPolicy)/controller/xattns_0/reduce_max": "attention (non-GEMM)",
+      "jit(loss)/jvp(jit(log_softmax))/sub": "loss",
+      "jit(loss)/jvp(VIMAPolicy)/VIMAPolicy.encode_prompt/VIMAPolicy.encode_language/lm.encode/"
+      "attn/add": "frozen LM / language model",
+      fwd: "object encoder / ViT",
+      "jit(loss)/jvp(VIMAPolicy)/controller/h_0/erfc": "controller (other)",
+      "jit(loss)/transpose(jvp(VIMAPolicy))/action_decoder/heads_50/add_any":
+      "action encoder / heads",
+  }
+  for op_name, want in cases.items():
+    assert kp.category(row(op_name)) == want, op_name
+  assert kp.category(row("jit(loss)/mul", "attend")) == "attention (non-GEMM)"
+  assert kp.category(dict(op_name="", function="", hlo=None)) == "(no HLO match)"
+  assert kp.category(dict(op_name="", function="", hlo="copy.3")) == "(no metadata)"
+
+
+def test_profile_attribution_of_a_cpu_trace(tmp_path):
+  """On a CPU host the join runs over XLA's CPU thunks (host events with args.hlo_op)."""
+  from benchmarks import kernel_profile as kp
+  compiled, args = _compiled_softmax_grad()
+  trace = kp.profile_steps(lambda: compiled(*args), 2, str(tmp_path / "prof"))
+  ops, source = kp.trace_ops(trace)
+  assert source == "host" and ops
+  out = tmp_path / "attr.json"
+  text = kp.profile_attribution(trace, compiled.as_text(), 2, str(out))
+  assert "attribution (host ops):" in text and "100% of the time matched" in text
+  saved = json.loads(out.read_text())
+  assert saved["source"] == "host" and saved["rows"] and set(saved["rollups"]) == {
+      "category", "module", "source", "primitive"}
+  assert all(r["hlo"] for r in saved["rows"])
+  assert any(r["source"].startswith("tests/test_model_bench_dropout.py:") or
+             "test_model_bench_dropout.py:" in r["source"] for r in saved["rows"])
