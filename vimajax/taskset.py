@@ -135,17 +135,37 @@ def make_sampler(taskset: TaskSet, grouped: bool | None = None, chunk: int | Non
     if not (grouped or n >= GROUPED_MIN_BATCH):
       return mixed(keys, task_ids)
     branch = taskset.branch_of[np.asarray(task_ids)]
-    parts, order = [], []
+    out = None
     for b in np.unique(branch):
       members = np.flatnonzero(branch == b)
       step = chunk or 1 << int(len(members) - 1).bit_length()
       for s in range(0, len(members), step):
         idx = members[s:s + step]
         pad = np.concatenate([idx, np.repeat(idx[-1:], step - len(idx))])
-        parts.append(jax.tree.map(lambda x, m=len(idx): x[:m], own[int(b)](keys[pad])))
-        order.append(idx)
-    inverse = np.empty(n, np.int64)
-    inverse[np.concatenate(order)] = np.arange(n)
-    return jax.tree.map(lambda *xs: jnp.concatenate(xs)[inverse], *parts)
+        part = own[int(b)](keys[pad])
+        if out is None:
+          out = _empty_rows(part, n + 1)
+        # each part's rows go to their places in request order; the padding to a spare last row
+        rows = np.concatenate([idx, np.full(step - len(idx), n)]).astype(np.int32)
+        out = _put_rows(out, part, rows)
+    return _drop_last_row(out)
 
   return sample
+
+
+@functools.partial(jax.jit, static_argnums=(1,))
+def _empty_rows(like, n: int):
+  return jax.tree.map(lambda x: jnp.zeros((n,) + x.shape[1:], x.dtype), like)
+
+
+@functools.partial(jax.jit, donate_argnums=(0,))
+def _put_rows(out, part, rows):
+  """One program per (batch, part) shape, whatever the task mix: the eager slice, concatenate and
+  gather of every Episode leaf it replaces compiled anew for each new mix (CPU, 3 tasks x 256
+  envs: 1.6 s per call)."""
+  return jax.tree.map(lambda o, p: o.at[rows].set(p), out, part)
+
+
+@jax.jit
+def _drop_last_row(out):
+  return jax.tree.map(lambda x: x[:-1], out)
