@@ -302,7 +302,7 @@ def bench(model_name, size, args, lm, lm_params, lm_label, budget, variants=("th
   timed-loop seconds of variant j (asked before and after its compile), None once spent: then
   variants after the first are skipped."""
   prompt_len = args.prompt_len or args.prompt_words + args.prompt_images * 2 * args.prompt_objects
-  overrides = dict(dtype="bfloat16", max_prompt_len=prompt_len)
+  overrides = dict(dtype="bfloat16", max_prompt_len=prompt_len, attention=args.attention)
   if args.quick:
     overrides.update(QUICK)
   cfg = sizes.get_config(model_name, size, **overrides)
@@ -336,6 +336,7 @@ def bench(model_name, size, args, lm, lm_params, lm_label, budget, variants=("th
     conf = dict(model=model_name, size=size, batch=args.batch, steps=args.steps,
                 objects_per_view=args.objects, prompt_objects_per_view=args.prompt_objects,
                 prompt_tokens=cfg.max_prompt_len, dtype=cfg.dtype, lm=lm_label, quick=args.quick,
+                attention=cfg.attention,
                 dropout=variant, random_bits_per_step=r["random_bits"],
                 params=int(n_params), lm_params=int(n_lm), matmul_flops_per_step=r["flops"],
                 xla_flops_per_step=r["flops_xla"], six_n_tokens=6 * (n_params - n_lm) * tokens,
@@ -452,6 +453,9 @@ def main(argv=None) -> int:
   ap.add_argument("--profile", default="", metavar="DIR",
                   help="after each variant's timing, profile --profile-steps steps into "
                   "DIR/<size>-<variant> (jax.profiler, Perfetto trace) and print the top kernels")
+  ap.add_argument("--attention", default="softmax",
+                  help="controller attention: softmax | xla | cudnn (the fused two have no "
+                  "attention-weight dropout, so they need --dropout off)")
   ap.add_argument("--profile-steps", type=int, default=2)
   ap.add_argument("--warmup", type=int, default=2)
   ap.add_argument("--iters", type=int, default=20, help="timed steps at most")
@@ -467,8 +471,13 @@ def main(argv=None) -> int:
     ap.error(f"unknown sizes {bad}; choose from {list(sizes.ALL_SIZES)}")
   try:
     variants = parse_dropout(args.dropout)
+    from models.controller import check_attention
+    check_attention(args.attention)
   except ValueError as e:
     ap.error(str(e))
+  if args.attention != "softmax" and set(variants) != {"off"}:
+    ap.error(f"--attention {args.attention} has no attention-weight dropout: use --dropout off "
+             f"(got {args.dropout})")
   cpu_safe_dispatch()
   t_start = time.perf_counter()
   print(f"benchmarks.model on {device_name()} ({jax.default_backend()}), peak bf16 "

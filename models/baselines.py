@@ -122,7 +122,7 @@ class _DecoderOnly(RecomputeRollout, PolicyBase):
                                      kernel_init=torch_linear)
     self.sep = self.param("sep", nn.initializers.zeros, (cfg.embed_dim,))
     self.controller = GPTStack(cfg.embed_dim, cfg.n_layers, cfg.sattn_heads, cfg.dropout,
-                               cfg.n_positions, cfg.compute_dtype)
+                               cfg.n_positions, cfg.compute_dtype, attention=cfg.attention)
 
   def run(self, batch: Batch, img_tok, img_mask, obs_tok, obs_mask, readout, deterministic):
     """img_tok [B, P, K, F], obs_tok [B, T, K', E] -> logits read at token `readout` of a step."""
@@ -204,7 +204,8 @@ class _Resampled(RecomputeRollout, PolicyBase):
     self.perceiver = Perceiver(c)
     self.obs_fusion_layer = nn.Dense(c.embed_dim, dtype=c.compute_dtype, kernel_init=torch_linear)
     self.controller = XAttnGPT(c.embed_dim, c.n_layers, c.xattn_heads, c.sattn_heads, c.dropout,
-                               c.n_positions, c.n_prompt_positions, c.compute_dtype)
+                               c.n_positions, c.n_prompt_positions, c.compute_dtype,
+                               attention=c.attention)
 
   def run(self, batch: Batch, img_lat, obs_lat, deterministic):
     """img_lat [B, P, 4, E], obs_lat [B, T, 4, E] -> logits at the last latent of each step."""

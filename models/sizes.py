@@ -51,6 +51,9 @@ class ModelConfig:
   sattn_heads: int = 8
   dropout: float = 0.1  # controller embedding / attention / MLP dropout
   dtype: str = "float32"  # compute dtype ("bfloat16" for training); params stay float32
+  # controller attention: "softmax" (explicit, with attention dropout) | "xla" | "cudnn"
+  # (jax.nn.dot_product_attention, no attention-weight dropout: for deterministic runs)
+  attention: str = "softmax"
   # Crop ViT (VIMA object tokens) and frame ViT (baselines): CLIP-style, §3.5 / §10.2.
   vit_width: int = 768
   vit_layers: int = 4
@@ -98,6 +101,8 @@ def get_config(model: str = "vima", size: str = "2M", **overrides) -> ModelConfi
   cfg = ModelConfig(model=model, size=size, embed_dim=e, n_layers=n, xattn_heads=hx,
                     sattn_heads=hs)
   cfg = dataclasses.replace(cfg, **overrides)
+  from models.controller import check_attention
+  check_attention(cfg.attention)
   _ = cfg.compute_dtype
   for heads in (cfg.xattn_heads, cfg.sattn_heads):
     if cfg.embed_dim % heads:

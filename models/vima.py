@@ -234,7 +234,8 @@ class VIMAPolicy(PolicyBase):
                                      cfg.vit_output_dim, cfg.bbox_hidden, cfg.crop_patch, dt)
     self.obs_fusion_layer = nn.Dense(cfg.embed_dim, dtype=dt, kernel_init=torch_linear)
     self.controller = XAttnGPT(cfg.embed_dim, cfg.n_layers, cfg.xattn_heads, cfg.sattn_heads,
-                               cfg.dropout, cfg.n_positions, cfg.n_prompt_positions, dt)
+                               cfg.dropout, cfg.n_positions, cfg.n_prompt_positions, dt,
+                               attention=cfg.attention)
 
   def encode_prompt(self, prompt: Prompt, deterministic=True):
     """-> prompt features incl. positional embedding [B, L_p, E], mask bool [B, L_p]."""

@@ -174,3 +174,28 @@ def test_attention_option_errors():
     mod.apply(p, x, mask, pos, deterministic=False, rngs={"dropout": jax.random.key(1)})
   no_drop = controller.GPTStack(16, 1, 2, dropout=0.0, attention="xla")
   no_drop.apply(p, x, mask, pos, deterministic=False, rngs={"dropout": jax.random.key(1)})
+
+
+def test_model_config_attention_reaches_the_policy_and_cli_checks_it(tmp_path):
+  """ModelConfig.attention: the whole tiny VIMA policy gives the same outputs with "xla" as with
+  "softmax" (deterministic); unknown values and fused attention with dropout are errors."""
+  from models import sizes
+  with pytest.raises(ValueError, match=r"'flash'.*\['softmax', 'xla', 'cudnn'\]"):
+    sizes.get_config("vima", "2M", attention="flash")
+  batch = bm.make_batch(2, 2, 2, 6, 1, 2, (64, 128), 1000)
+  outs = {}
+  for att in ("softmax", "xla"):
+    cfg = sizes.get_config("vima", "2M", max_prompt_len=8, attention=att, **bm.QUICK)
+    from models import baselines
+    model = baselines.make_model(cfg, bm.make_lm("tiny", None, jnp.float32)[0])
+    params = bm.init_params(model, jax.random.key(0), batch)
+    outs[att] = model.apply(params, batch, True)
+    if att == "xla":  # the option reached the controller: its dropout guard fires
+      with pytest.raises(ValueError, match="no attention-weight dropout"):
+        model.apply(params, batch, False, rngs={"dropout": jax.random.key(1)})
+  for a, b in zip(jax.tree.leaves(outs["softmax"]), jax.tree.leaves(outs["xla"])):
+    np.testing.assert_allclose(np.asarray(a, np.float32), np.asarray(b, np.float32), atol=1e-5)
+  with pytest.raises(SystemExit):
+    bm.main(["--sizes", "2M", "--attention", "xla", "--dropout", "rbg"])
+  with pytest.raises(SystemExit):
+    bm.main(["--sizes", "2M", "--attention", "flash"])
