@@ -65,7 +65,14 @@ stage_primprobe() {
 }
 stage_model() {
   python3 -m benchmarks.model --sizes "${MODEL_SIZES:-20M,92M,200M}" --batch 128 --max-seconds "${MODEL_SECONDS:-120}" \
-    ${MODEL_DROPOUT:+--dropout "$MODEL_DROPOUT"} ${MODEL_PROFILE:+--profile "$MODEL_PROFILE"}
+    ${MODEL_DROPOUT:+--dropout "$MODEL_DROPOUT"} ${MODEL_PROFILE:+--profile "$MODEL_PROFILE"} \
+    ${MODEL_ATTENTION:+--attention "$MODEL_ATTENTION"}
+  # the kernel attribution (top non-GEMM kernels with their JAX source lines) comes back
+  if [ -n "${MODEL_PROFILE:-}" ]; then
+    for d in "$MODEL_PROFILE"/*/; do
+      [ -f "$d/kernel_attribution.json" ] && cp "$d/kernel_attribution.json" "$ART/attribution_$(basename "$d").json"
+    done
+  fi
 }
 stage_train() {
   python3 -m benchmarks.train --sizes "${TRAIN_SIZES:-2M,20M,200M}" --batch 128 --max-seconds "${TRAIN_SECONDS:-150}" \
@@ -105,7 +112,10 @@ declare -A LIMIT=([env]=60 [world]=240 [worldjax]=150 [prim]=200 [primprobe]=320
 
 pack() {
   cp benchmarks/results.csv "$OUT/results.csv" 2>/dev/null
-  tar -czf "$OUT/artifacts.tar.gz" -C "$ART" . 2>/dev/null
+  # files under 3 MiB only: one big file (an eval dir's frames) kept every later call's artifacts
+  # over the 16 MiB a returned file may have (session 14); the big ones are listed instead
+  (cd "$ART" && find . -type f -size +3M > "$OUT/artifacts_left_out.txt" \
+    && find . -type f -size -3M -print0 | tar -czf "$OUT/artifacts.tar.gz" --null -T -) 2>/dev/null
 }
 
 for s in "$@"; do
