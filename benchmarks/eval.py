@@ -13,6 +13,14 @@ here (config.json of `base.make_config("vima", size)` with a randomly initialise
 architecture, and params drawn N(0, 0.02) in the model's shapes), loaded by the protocol's own
 `load_checkpoint`, so the path is the one a trained checkpoint takes. Rows go to
 benchmarks/results.csv unless --no-record.
+
+Where the time goes: every level logs and stores its breakdown (`eval.profile`: sampling, host
+prompt assembly by part, rollout calls, loop ticks and slot steps, ms per tick, compiles with trace
+and lowering); rows `level_wall_s/<policy>/<level>` carry it in their config. With --probe (agent
+part, default tick) a tick's parts (start = world reset + prompt encoding, observe = render and
+crops, act = policy step; physics: the executor step too) are then timed on one batch of num_envs,
+each compiled alone: rows `tick_part_ms/<policy>/<part>`. The JSON and rows of the levels are
+written before the probe runs.
 """
 from __future__ import annotations
 
@@ -56,6 +64,10 @@ def main(argv=None) -> int:
   p.add_argument("--agent-queue", type=int, default=None,
                  help="agent part: the same (default 1: the agent's prompt encoder would rerun "
                       "at every refill)")
+  p.add_argument("--probe", default="tick", choices=("none", "tick", "physics"),
+                 help="agent part, after the levels: time a tick's parts (start, prompt "
+                      "encoding, observe, act; physics: the executor step too) on one batch, "
+                      "each compiled alone (eval.profile.probe_tick; not in the protocol wall)")
   p.add_argument("--out", default=None, help="tables per part under OUT/<part>")
   p.add_argument("--json", default=None)
   p.add_argument("--no-record", dest="record", action="store_false")
@@ -71,41 +83,67 @@ def main(argv=None) -> int:
   report = dict(device=results.device_name(), versions=results.versions(), parts={})
   for part in parts:
     t0 = time.time()
+    name = "oracle" if part == "oracle" else f"vima-{a.size}" + ("-tiny" if a.tiny else "")
+    done = set()  # what of this part is recorded: "levels" (before the probe), "probe"
+
+    def save(s, part=part, name=name, t0=t0, done=done):
+      """Records what finished (called before the probe, so a run cut short keeps the levels)."""
+      report["parts"][part] = _part_report(s, name, time.time() - t0, a)
+      if a.record:
+        _record(s, name, a, levels="levels" not in done, probe=s["meta"]["probe"] is not None)
+      done.add("levels")
+      if a.json:
+        with open(a.json, "w") as f:
+          json.dump(report, f, indent=1, default=str)
+
     kw = dict(episodes_per_task=a.episodes_per_task, num_envs=a.num_envs, executor=a.executor,
               tasks=tasks, backend=a.backend, out=os.path.join(out_root, part),
               queue=a.queue if part == "oracle" else a.agent_queue,
-              log=lambda m: print(m, flush=True))
-    name = "oracle"
+              probe=None if part == "oracle" or a.probe == "none" else a.probe,
+              before_probe=save, log=lambda m: print(m, flush=True))
     if part == "oracle":
       s = protocol.evaluate(a.levels, "oracle", **kw)
     else:
       run, _ = write_random_run(os.path.join(out_root, "agent-run"), a.size, a.tiny)
-      name = f"vima-{a.size}" + ("-tiny" if a.tiny else "")
       s = protocol.evaluate(a.levels, checkpoint=str(run), **kw)
-    wall = time.time() - t0
-    lv = {k: dict(wall_s=v["wall_s"], sample_s=v["sample_s"]) for k, v in s["meta"]["levels"].items()}
-    report["parts"][part] = dict(policy=name, wall_s=wall, protocol_wall_s=s["meta"]["wall_s"],
-                                 means=s["means"], levels=lv, files=s.get("files"),
-                                 episodes_per_task=a.episodes_per_task, num_envs=a.num_envs,
-                                 queue=s["meta"]["queue"], start_lanes=s["meta"]["start_lanes"])
-    print(f"[eval {part}] {name}: {wall:.1f} s wall (protocol {s['meta']['wall_s']:.1f} s); "
-          f"means {s['means']}", flush=True)
-    if a.record:
-      cfg = dict(levels=a.levels, episodes_per_task=a.episodes_per_task, executor=a.executor,
-                 policy=name, tasks=a.tasks or "all", queue=s["meta"]["queue"],
-                 start_lanes=s["meta"]["start_lanes"])
-      from vimajax.sim_source import resolve_impl
-      backend = resolve_impl(a.backend) if a.executor == "physics" else "kinematic"
-      results.append("eval", f"protocol_wall_s/{name}", s["meta"]["wall_s"], "s", backend=backend,
-                     num_envs=a.num_envs, config=cfg)
-      for level, mean in s["means"].items():
-        results.append("eval", f"level_mean/{name}/{level}", mean, "%", backend=backend,
-                       num_envs=a.num_envs, config=cfg)
-    if a.json:  # after every part: a run cut short keeps what finished
-      with open(a.json, "w") as f:
-        json.dump(report, f, indent=1, default=str)
+    print(f"[eval {part}] {name}: {time.time() - t0:.1f} s wall (protocol "
+          f"{s['meta']['wall_s']:.1f} s); means {s['means']}", flush=True)
+    save(s)
   print(json.dumps(report, indent=1, default=str))
   return 0
+
+
+def _part_report(s, name: str, wall: float, a) -> dict:
+  lv = {k: dict(wall_s=v["wall_s"], sample_s=v["sample_s"], time=v["time"])
+        for k, v in s["meta"]["levels"].items()}
+  return dict(policy=name, wall_s=wall, protocol_wall_s=s["meta"]["wall_s"], means=s["means"],
+              levels=lv, probe=s["meta"]["probe"], files=s.get("files"),
+              episodes_per_task=a.episodes_per_task, num_envs=a.num_envs,
+              queue=s["meta"]["queue"], start_lanes=s["meta"]["start_lanes"])
+
+
+def _record(s, name: str, a, *, levels: bool, probe: bool):
+  """results.csv rows: the protocol wall, per level its mean and wall (config: the level's time
+  breakdown, `eval.profile`), and the probe's ms per tick part."""
+  from vimajax.sim_source import resolve_impl
+  cfg = dict(levels=a.levels, episodes_per_task=a.episodes_per_task, executor=a.executor,
+             policy=name, tasks=a.tasks or "all", queue=s["meta"]["queue"],
+             start_lanes=s["meta"]["start_lanes"])
+  row = dict(backend=resolve_impl(a.backend) if a.executor == "physics" else "kinematic",
+             num_envs=a.num_envs)
+  if levels:
+    results.append("eval", f"protocol_wall_s/{name}", s["meta"]["wall_s"], "s", config=cfg, **row)
+    for level, mean in s["means"].items():
+      results.append("eval", f"level_mean/{name}/{level}", mean, "%", config=cfg, **row)
+      info = s["meta"]["levels"][level]
+      results.append("eval", f"level_wall_s/{name}/{level}", info["wall_s"], "s",
+                     config=dict(cfg, level=level, time=info["time"]), **row)
+  if probe:
+    p = s["meta"]["probe"]
+    for k, v in p["parts"].items():
+      results.append("eval", f"tick_part_ms/{name}/{k}", v["ms"], "ms",
+                     config=dict(cfg, first_s=v["first_s"], batch=p["batch"], probe=a.probe),
+                     **row)
 
 
 if __name__ == "__main__":

@@ -3,7 +3,9 @@ training run's checkpoint loaded as model, params and input spec (`load_checkpoi
 observer and prompt builder the rollout feeds it with (`agent_io`)."""
 from __future__ import annotations
 
+import collections
 import json
+import time
 from pathlib import Path
 
 import jax
@@ -43,7 +45,8 @@ def load_checkpoint(run_dir) -> dict:
 
 
 def agent_io(ag: dict, executor, num_envs: int, variant: str | None):
-  """-> (observer for the rollout, prompt_builder(episodes, taskset, keys) -> PromptObs [B])."""
+  """-> (observer for the rollout, prompt_builder(episodes, taskset, keys) -> PromptObs [B]);
+  prompt_builder.clock: a Counter of its seconds by part (`build_prompts`; upload_s: to device)."""
   from vimajax.world import World, WorldConfig
   spec = ag["spec"]
   if isinstance(executor, ro.PhysicsExecutor):
@@ -63,10 +66,16 @@ def agent_io(ag: dict, executor, num_envs: int, variant: str | None):
     observer = prompts_obs = cpu
   transform = variants.prompt_transform(variant, ag["lm_name"])
 
+  clock = collections.Counter()
+
   def prompt_builder(episodes, ts, keys):
     p = pol.build_prompts(episodes, ts, ag["tokenizer"], prompts_obs,
-                          max_items=spec.max_prompt_items,
-                          prompt_slots=spec.prompt_slots, transform=transform, keys=keys)
-    return jax.tree.map(jnp.asarray, p)
+                          max_items=spec.max_prompt_items, prompt_slots=spec.prompt_slots,
+                          transform=transform, keys=keys, clock=clock)
+    t = time.perf_counter()
+    p = jax.tree.map(jnp.asarray, p)
+    clock["upload_s"] += time.perf_counter() - t
+    return p
 
+  prompt_builder.clock = clock  # seconds by part, summed over calls (`build_prompts`)
   return observer, prompt_builder

@@ -4,11 +4,13 @@ sampled with retries (`_sample_level`) by a sampler kept per level (`_level_samp
 from __future__ import annotations
 
 import functools
+import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from eval import profile
 from eval.levels import level_taskset
 from vimajax import rollout as ro
 from vimajax.tasks import episode_key
@@ -20,6 +22,17 @@ ROLLOUT_STREAM = 1000  # the attempt index whose key drives the rollout (policy 
 
 def eval_key(task: str, level: str, episode: int, attempt: int = 0, seed: int = EVAL_SEED):
   return jax.random.fold_in(episode_key(task, level, episode, seed), attempt)
+
+
+def sample_level(level: str, tasks, variant, per_task: int, num_envs: int, seed: int) -> dict:
+  """A level's episodes as `run_level` takes them, with the time and compiles it took (in the
+  calling thread: `evaluate` samples the next levels on a worker while a level runs).
+  -> dict(ts, notes, jobs, eps, keys, ok, attempt, work_s, compiles)."""
+  t0, window = time.time(), profile.CompileWindow()
+  ts, notes, sampler = _level_sampler(level, tuple(tasks) if tasks else None, variant)
+  jobs, eps, keys, ok, attempt = _sample_level(ts, sampler, ts.names, per_task, num_envs, seed)
+  return dict(ts=ts, notes=notes, jobs=jobs, eps=eps, keys=keys, ok=ok, attempt=attempt,
+              work_s=time.time() - t0, compiles=window.summary())
 
 
 def _sample_level(ts, sampler, names, per_task, num_envs, seed):

@@ -182,6 +182,40 @@ def test_tiny_oracle_protocol_run(tmp_path):
   assert js["meta"]["policy"] == "oracle" and js["meta"]["episodes_per_task"] == 4
   # the oracle runs with the oracle-only goals, on the rollout program all levels share
   assert s["meta"]["levels"]["L1"]["include_oracle_goals"] and s["meta"]["shared_rollout"]
+  # the time breakdown: lockstep calls of 4 envs, ticks = each call's most steps
+  tm = s["meta"]["levels"]["L1"]["time"]
+  assert tm["episodes"] == 8 and tm["calls"] == 2 and tm["slot_steps"] == 4 * tm["ticks"]
+  assert tm["agent_steps"] == round(sum(c["mean_steps"] * c["episodes"] for c in cells.values()))
+  assert tm["agent_steps"] <= tm["slot_steps"] and len(tm["ticks_per_call"]) == 2
+  assert js["meta"]["levels"]["L1"]["time"]["ticks"] == tm["ticks"] and s["meta"]["probe"] is None
+
+
+def test_compile_window_counts_its_thread_only():
+  """eval.profile: compiles of the window's thread are counted, another thread's are not; nested
+  spans count once."""
+  import threading
+  from eval import profile
+  assert profile._union_s([(0.0, 2.0), (0.5, 1.0), (3.0, 4.0)]) == 3.0
+  def in_window(x):
+    return x * 3 + 0.125
+
+  def in_other_thread(x):
+    return x - 7
+
+  w = profile.CompileWindow()
+  jax.jit(in_window)(np.ones(5, np.float32))
+  t = threading.Thread(target=lambda: jax.jit(in_other_thread)(np.ones(6, np.float32)))
+  t.start()
+  t.join()
+  got = w.summary()
+  assert got["count"] >= 1 and got["secs"] > 0 and w.seconds() >= got["secs"]
+  assert "jit(in_window)" in got["top"] and "jit(in_other_thread)" not in got["top"]
+  assert profile.CompileWindow().summary()["count"] == 0
+
+
+def test_unknown_probe():
+  with pytest.raises(protocol.ProtocolError, match="tick, physics"):
+    protocol.evaluate("L1", probe="render", episodes_per_task=1)
 
 
 def test_oracle_protocol_needs_oracle_goals_on_rearrange(shared_runner):

@@ -21,6 +21,7 @@ The observers (what a learned policy sees: `CpuObserver`, `ItemsObserver`, `Warp
 from __future__ import annotations
 
 import dataclasses
+import time
 from typing import Any, Callable
 
 import jax
@@ -136,7 +137,7 @@ def random_policy() -> Policy:
 
 
 def build_prompts(episodes, taskset, tokenizer, observer, *, max_items: int,
-                  prompt_slots: int, transform=None, keys=None):
+                  prompt_slots: int, transform=None, keys=None, clock=None):
   """Host: a batch of episodes -> PromptObs [B] (numpy); `observer` (CpuObserver or ItemsObserver)
   renders every prompt image of the batch in one `batch_images` call.
 
@@ -145,7 +146,10 @@ def build_prompts(episodes, taskset, tokenizer, observer, *, max_items: int,
   (models.language.PromptTokenizer) into the model's item layout; each placeholder p of the
   episode's PromptSpec is rendered in its mode (object / scene) and cut into `prompt_slots`
   objects per view. Placeholders keep their PromptSpec index p (P = MAX_PLACEHOLDERS images).
+  clock: a collections.Counter that gains the seconds of text_s (fetch, prompt strings,
+  tokenising), images_s (the batched render and crops) and stack_s (assembly); None: not timed.
   """
+  t0 = time.perf_counter()
   from models.vima import Images, make_prompt_layout
   from vimajax.tasks import prompts as pr
   host = jax.tree.map(np.asarray, jax.device_get(episodes))
@@ -165,7 +169,9 @@ def build_prompts(episodes, taskset, tokenizer, observer, *, max_items: int,
         lay = jax.tree.map(lambda x: x[p], ep.prompt.layout)
         reqs.append((lay, pr.KIND_NAMES[kind], prompt_slots))
         where.append((i, p))
+  t1 = time.perf_counter()
   got = observer.batch_images(reqs)  # one batched render of every prompt image
+  t2 = time.perf_counter()
   per_ep = [[None] * host.prompt.names.shape[1] for _ in range(b)]
   for (i, p), f in zip(where, got):
     per_ep[i][p] = f
@@ -175,7 +181,12 @@ def build_prompts(episodes, taskset, tokenizer, observer, *, max_items: int,
     per = [x if x is not None else {k: np.zeros_like(v) for k, v in full.items()} for x in per]
     imgs.append({k: np.stack([x[k] for x in per]) for k in full})
   st = lambda k: np.stack([im[k] for im in imgs]) if k in imgs[0] else None
-  return PromptObs(item_type=np.stack([r[0] for r in rows]), word=np.stack([r[1] for r in rows]),
-                   image=np.stack([r[2] for r in rows]),
-                   images=Images(crops=st("crops"), bbox=st("bbox"), obj_mask=st("obj_mask"),
-                                 rgb=st("rgb")))
+  out = PromptObs(item_type=np.stack([r[0] for r in rows]), word=np.stack([r[1] for r in rows]),
+                  image=np.stack([r[2] for r in rows]),
+                  images=Images(crops=st("crops"), bbox=st("bbox"), obj_mask=st("obj_mask"),
+                                rgb=st("rgb")))
+  if clock is not None:
+    clock["text_s"] += t1 - t0
+    clock["images_s"] += t2 - t1
+    clock["stack_s"] += time.perf_counter() - t2
+  return out
