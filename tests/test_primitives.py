@@ -168,6 +168,41 @@ def test_batch_contacts_match_the_per_env_query(world, pick_batch):
   np.testing.assert_array_equal(got, want)
 
 
+def test_blend_budget_shortens_only_long_pairs():
+  """Plan level: pairs of blends within `blend_budget` keep their steps; a longer pair shrinks to
+  the budget, each blend keeping at least `min_blend_steps`."""
+  from vimajax.motion import _budget_blends
+  cfg = P.PrimitiveConfig()
+  lo, budget = cfg.min_blend_steps, cfg.blend_budget
+  for b0, b1 in ((20, 20), (40, 70), (30, 50)):
+    assert tuple(float(x) for x in _budget_blends(cfg, b0, b1)) == (b0, b1)
+  for b0, b1 in ((68, 81), (77, 76), (20, 133)):
+    n0, n1 = (float(x) for x in _budget_blends(cfg, jnp.float32(b0), jnp.float32(b1)))
+    assert lo <= n0 <= b0 and lo <= n1 <= b1 and n0 + n1 <= budget, (b0, b1, n0, n1)
+  assert P.step_limit(cfg, P.PICK) == cfg.max_steps == 200  # issue 3 step budget
+  assert P.step_limit(cfg, P.PUSH) == cfg.push_max_steps
+
+
+def test_long_move_with_big_turn_ends_within_the_step_budget(world):
+  """The slowest of 21,000 benchmark trials (benchmarks/primitives.py, seed 0, flower 741: from
+  the far corner, 47 cm, a 4.4 rad turn): its blends of 68 + 81 steps took it to 228 steps
+  before the blend budget and the wait deadlines. Placed within tolerance, in <= 200 steps."""
+  y0, y1, p1 = 2.844, -1.606, (0.3608, -0.0476)
+  lay = _stack([_layout([("flower", (0.6943, -0.3766), 0.0)])])
+  act = _stack([_action((0.6943, -0.3766), y0, p1, y1)])
+  out, info = jax.jit(lambda s, a: P.batch_run(world, s, a, "pick_place"))(world.batch_reset(lay),
+                                                                            act)
+  pos, quat = jax.jit(jax.vmap(world.object_poses))(out)
+  info, pos, quat = jax.device_get(info), np.asarray(pos), np.asarray(quat)
+  err_pos = np.linalg.norm(pos[0, 0, :2] - np.array(p1))
+  err_yaw = _angle_diff(_yaw_of(quat[0, 0]), y1 - y0, E.OBJECTS[_type("flower")].symmetry)
+  print(f"\nflower long move: {int(info.steps[0])} steps, {err_pos * 1000:.1f} mm, "
+        f"{np.degrees(err_yaw):.2f} deg")
+  assert bool(info.grasped[0]) and not bool(info.failed[0])
+  assert err_pos < POS_TOL and err_yaw < YAW_TOL
+  assert int(info.steps[0]) <= 200
+
+
 def test_unknown_primitive_and_bad_action_name_the_choices(world):
   with pytest.raises(KeyError, match="pose0_position"):
     P.clip_action({"pose1_position": np.zeros(2)})

@@ -29,13 +29,14 @@ def _track(cfg, c, target, h_contact):
   return z, (z - c.z) / dt
 
 
-def _aligned(cfg, c, u, tip_xy, xy, still=True, push=False):
+def _aligned(cfg, c, u, tip_xy, xy, still=True, push=False, late=False):
   """The blend is done and the tip is within `align_tol` of xy (and `still`): the final descent
   may start (a contact made on the way in would grasp, or push, off-centre). After `hover_wait`
-  steps of waiting it starts anyway. The blade (`push`) starts behind the objects: looser."""
+  steps of waiting it starts anyway, and when `late` (past a deadline) after `min_hover`. The
+  blade (`push`) starts behind the objects: looser."""
   tol, wait = (cfg.push_align_tol, cfg.push_hover_wait) if push else (cfg.align_tol, cfg.hover_wait)
   near = (jnp.linalg.norm(tip_xy - xy) < tol) & still
-  return (u >= 1.0) & (near | (c.wait >= wait))
+  return (u >= 1.0) & (near | (c.wait >= wait) | (late & (c.wait >= cfg.min_hover)))
 
 
 def _approach(cfg, plan, c, sn, floor, brake: bool = True):
@@ -72,7 +73,10 @@ def _control_pick_place(cfg: PrimitiveConfig, plan: Plan, c: Ctrl, sn: Sense):
   # Carried at the hover height over the place point (at least clear of every object), then,
   # once over it, down until the held object touches.
   hover = jnp.maximum(top1 + hold + cfg.slow_zone + cfg.hover, clear_b)
-  dnb = c.down | _aligned(cfg, c, ub, sn.tip_xy, plan.xy1, sn.speed < cfg.swing_speed)
+  # The swing wait (the object rarely swings below swing_speed: it mostly runs to hover_wait)
+  # ends at the descent deadline, so that a primitive with long blends still ends in max_steps.
+  dnb = c.down | _aligned(cfg, c, ub, sn.tip_xy, plan.xy1, sn.speed < cfg.swing_speed,
+                          late=c.steps >= cfg.descent_deadline)
   target = jnp.where(dnb, floor, hover)
   zb, vzb = _track(cfg, c, target, sn.held_bottom - top1)
   sb = _minjerk(ub)
@@ -82,13 +86,16 @@ def _control_pick_place(cfg: PrimitiveConfig, plan: Plan, c: Ctrl, sn: Sense):
   # PLACE: resting on the surface, hold still until the object stops turning (its VIMA inertia
   # of 1 kg m^2 would keep any spin after release), then release.
   still = (sn.held_spin < cfg.release_spin) & (sn.speed < cfg.release_speed) & (c.t >= 2)
-  release = (c.stage == ST_PLACE) & (still | (c.t >= cfg.release_wait))
-  # C: retreat above every object, wait for the objects to settle.
+  late_p = (c.steps >= cfg.release_deadline) & (c.t >= cfg.min_rest)
+  release = (c.stage == ST_PLACE) & (still | (c.t >= cfg.release_wait) | late_p)
+  # C: retreat above every object, wait for the objects to settle (until the settle deadline;
+  # `PrimitiveInfo.settled` still reports whether they did).
   z_ret = jnp.minimum(_max_top(sn, -1) + cfg.retreat, cfg.top_height)
   zc, vzc = _track(cfg, c, jnp.maximum(z_ret, c.z), 1.0)
   sc = _minjerk(c.u)
   qc = (1 - sc) * _at_height(cfg, plan.col0, zc) + sc * _at_height(cfg, plan.col1, zc)
-  finished = (c.z >= z_ret - 1e-4) & (sn.speed < cfg.settle_speed) & (c.t >= 2)
+  still_c = (sn.speed < cfg.settle_speed) | (c.steps >= cfg.settle_deadline)
+  finished = (c.z >= z_ret - 1e-4) & still_c & (c.t >= 2)
 
   st = c.stage
   qp = _at_height(cfg, plan.col1, c.z)

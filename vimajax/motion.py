@@ -21,7 +21,8 @@ ST_APPROACH, ST_CARRY, ST_PLACE, ST_RETREAT, ST_DONE = 0, 1, 2, 3, 4  # controll
 
 @dataclasses.dataclass(frozen=True)
 class PrimitiveConfig:
-  max_steps: int = 240  # loop bound (physics steps) per primitive
+  max_steps: int = 200  # loop bound (physics steps) of the pick-place (issue 3 budget)
+  push_max_steps: int = 240  # of the push: a 40 cm push takes ~200 steps, 50 cm ~235
   dt: float = 1.0 / 240.0  # the world's physics step (vimajax.world)
   top_height: float = 0.32  # pre-pick / pre-place height (§1.6); cap of every motion
   push_top_height: float = 0.31
@@ -44,6 +45,13 @@ class PrimitiveConfig:
   retreat: float = 0.03  # m above the highest object where the retreat ends
   joint_speed: tuple = (9.0, 9.0, 9.0, 15.0, 15.0, 24.0)  # rad/s caps for the column blends
   min_blend_steps: int = 20
+  # Pick-place schedule deadlines (steps since the primitive began), so it ends within max_steps:
+  blend_budget: int = 110  # approach + carry blends together; a longer pair runs faster
+  descent_deadline: int = 150  # the carry's hover wait ends here (descent starts) ...
+  min_hover: int = 4  # ... after at least this many steps at the hover
+  release_deadline: int = 172  # the place releases here ...
+  min_rest: int = 4  # ... after at least this many steps resting
+  settle_deadline: int = 196  # the retreat, once up, ends here even if objects still move
   push_speed: float = 0.9  # m/s, cruise speed of the push
   push_accel: float = 10.0  # m/s^2 speeding up behind the objects
   push_decel: float = 6.0  # m/s^2 slowing down: below friction (~g) so objects stop with it
@@ -110,6 +118,7 @@ class Ctrl:
   done: jnp.ndarray  # bool []
   failed: jnp.ndarray  # bool []
   steps: jnp.ndarray  # int32 []
+  limit: jnp.ndarray  # int32 [] step bound of the primitive (its kind's max_steps)
 
 
 def _minjerk(u):
@@ -161,6 +170,16 @@ def _blend_steps(cfg, qa, qb):
   return jnp.maximum(jnp.ceil(t), cfg.min_blend_steps)
 
 
+def _budget_blends(cfg, b0, b1):
+  """Blend steps (approach b0, carry b1) shortened so that b0 + b1 <= `blend_budget`: the part of
+  each above `min_blend_steps` shrinks by one factor (joint speeds rise by at most
+  b / shortened b). Pairs within the budget are unchanged. -> (b0 [], b1 [])."""
+  lo = float(cfg.min_blend_steps)
+  excess = jnp.maximum(b0 + b1 - 2.0 * lo, 1e-6)
+  f = jnp.minimum(1.0, (cfg.blend_budget - 2.0 * lo) / excess)
+  return jnp.floor(lo + (b0 - lo) * f), jnp.floor(lo + (b1 - lo) * f)
+
+
 def _top_at(sense, xy, exclude):
   """Estimated surface height under xy (ground 0), ignoring slot `exclude`."""
   s = jnp.arange(sense.top.shape[0])
@@ -197,9 +216,10 @@ def plan_pick_place(cfg: PrimitiveConfig, action: dict, q_start) -> Plan:
                         kin.quat_xyzw_to_yaw(a["pose0_rotation"]))
   col0, ok0 = _column(cfg, a["pose0_position"], yaw_now, q_start)
   col1, ok1 = _column(cfg, a["pose1_position"], yaw_now + turn, col0[0])
+  b0, b1 = _budget_blends(cfg, _blend_steps(cfg, q_start, col0[0]),
+                          _blend_steps(cfg, col0[0], col1[0]))
   return Plan(PICK, col0, col1, jnp.zeros((cfg.push_waypoints, 6)), a["pose0_position"],
-              a["pose1_position"], _blend_steps(cfg, q_start, col0[0]),
-              _blend_steps(cfg, col0[0], col1[0]), ok0 & ok1 & ~bad)
+              a["pose1_position"], b0, b1, ok0 & ok1 & ~bad)
 
 
 def plan_push(cfg: PrimitiveConfig, action: dict, q_start) -> Plan:
@@ -228,11 +248,16 @@ def plan_push(cfg: PrimitiveConfig, action: dict, q_start) -> Plan:
               ok0 & ok1 & jnp.all(oks) & ~bad)
 
 
-def init_ctrl(plan: Plan, q_start, tip_z, top_height) -> Ctrl:
+def step_limit(cfg: PrimitiveConfig, kind: int) -> int:
+  """The loop bound (physics steps) of a primitive kind (PICK / PUSH)."""
+  return cfg.max_steps if kind == PICK else cfg.push_max_steps
+
+
+def init_ctrl(plan: Plan, q_start, tip_z, top_height, limit: int) -> Ctrl:
   z = jnp.minimum(jnp.maximum(tip_z, 0.0), top_height)
   return Ctrl(stage=jnp.asarray(ST_APPROACH, jnp.int32), t=jnp.asarray(0, jnp.int32),
               u=jnp.float32(0.0), v=jnp.float32(0.0), z=jnp.asarray(z, jnp.float32),
               vz=jnp.float32(0.0), down=jnp.asarray(False), wait=jnp.asarray(0, jnp.int32),
               q_start=q_start, q_ref=q_start, q_ref2=q_start,
               grasped=jnp.asarray(False), done=~plan.ok, failed=~plan.ok,
-              steps=jnp.asarray(0, jnp.int32))
+              steps=jnp.asarray(0, jnp.int32), limit=jnp.asarray(limit, jnp.int32))

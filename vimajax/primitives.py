@@ -5,13 +5,14 @@ vmapped step, early exit when every env is done), the one that works on MJX-Warp
 `batch_run_mixed` runs a batch whose envs have different primitives (a kind per env) in ONE such
 loop. Plans and controllers live in `vimajax.motion` / `vimajax.control`.
 
-Each primitive is one bounded loop over physics steps (`max_steps` 240; the pick-place takes
-130-190). Before the loop it clips the action to the bounds (§1.5, §9.4) and solves the
-closed-form IK for joint *waypoints* (vertical columns over the pick / place points, the push
+Each primitive is one bounded loop over physics steps (pick-place: `max_steps` 200, issue 3's
+budget; it takes 125-197, mean ~155. Push: `push_max_steps` 240, as a push of 40 cm takes ~200 steps
+and one of 50 cm ~235). Before the loop it clips the action to the bounds (§1.5, §9.4) and solves
+the closed-form IK for joint *waypoints* (vertical columns over the pick / place points, the push
 segment); afterwards it only interpolates between them in joint space. Per step a controller
-(`vimajax.motion`) reads a `Sense` of the state (contacts, heights, tip xy, object speeds) and
-sets the joint targets, with velocity and acceleration feed-forward (arm mass matrix / kp, plus
-the held object's 1 kg m^2 yaw inertia); the world integrates one physics step.
+(`vimajax.motion`) reads a `Sense` of the state (contacts, heights, tip xy, object speeds) and sets
+the joint targets, with velocity and acceleration feed-forward (arm mass matrix / kp, plus the held
+object's 1 kg m^2 yaw inertia); the world integrates one physics step.
 
 Pick-place (stages):
   A  approach: joint blend to the pick column, the tip down to a hover height over the pick
@@ -22,6 +23,10 @@ Pick-place (stages):
      tip is over the place point and the held object has stopped swinging, down until it touches.
   P  rest there until the object is still (spin, speed), release.
   C  retreat upwards while the objects settle (speed < 5e-3 m/s, §1.6); then done.
+Deadlines keep the pick-place within `max_steps`: the two blends together last at most
+`blend_budget` steps (a longer pair runs faster), and the waits end at step deadlines (B's swing
+wait at `descent_deadline`, P's rest at `release_deadline`, C's settling at `settle_deadline`;
+`settled` reports whether the objects did). Without them long moves with big turns took up to ~230.
 Vertical motion has bounded speed and acceleration (`_track`): a step in speed kicks the servos.
 Push: A as above over p0 - 2 cm d, down to 5 mm, blade yaw atan2(d) (or + pi, the same blade,
 whichever is nearer the tool's yaw); a straight push at 5 mm to p1 - 5 cm d with a trapezoidal
@@ -43,7 +48,7 @@ from flax import struct
 
 from vimajax.control import control_pick_place, control_push  # noqa: F401
 from vimajax.motion import (PICK, POS_HIGH, POS_LOW, PUSH, Ctrl, Plan, PrimitiveConfig,  # noqa: F401
-                            Sense, clip_action, init_ctrl, plan_pick_place, plan_push)
+                            Sense, clip_action, init_ctrl, plan_pick_place, plan_push, step_limit)
 from vimajax.numerics import full_precision
 from vimajax.primitive_model import _INERTIA_CACHE, _arm_inertia, _tool_yaw, with_model  # noqa: F401
 from vimajax.primitive_sense import _half_height, _yaw, make_sense, sense  # noqa: F401
@@ -101,11 +106,13 @@ def _start(world, cfg, kind, state, action):
   q_start = jnp.where(jnp.all(jnp.isfinite(d.ctrl)), d.ctrl, d.qpos[jnp.asarray(world.ix.arm_qpos)])
   plan = planner(cfg, action, q_start)
   top = cfg.top_height if plan.kind == PICK else cfg.push_top_height
-  return plan, init_ctrl(plan, q_start, world.tool_tip_pose(state)[0][2], top)
+  return plan, init_ctrl(plan, q_start, world.tool_tip_pose(state)[0][2], top,
+                         step_limit(cfg, plan.kind))
 
 
 def _live(cfg, c):
-  return ~c.done & (c.steps < cfg.max_steps)
+  """Still running: not done and within its kind's step bound (`Ctrl.limit`)."""
+  return ~c.done & (c.steps < c.limit)
 
 
 def batch_contacts(world, states):
@@ -146,9 +153,10 @@ def run(world, state, action: dict, kind: str = "pick_place",
   """One primitive on ONE env. -> (WorldState, PrimitiveInfo).
 
   loop "while": a `lax.while_loop` that ends when the primitive does (MJX-JAX; under vmap it runs
-  until every env is done). "scan": a fixed `max_steps` scan in which a finished env stands
-  still: the form that also works inside `vmap` on MJX-Warp, whose unbatched contact buffer cannot
-  pass through a vmapped while_loop. For batches prefer `batch_run` (early exit, both backends)."""
+  until every env is done). "scan": a fixed scan of the kind's step bound in which a finished env
+  stands still: the form that also works inside `vmap` on MJX-Warp, whose unbatched contact buffer
+  cannot pass through a vmapped while_loop. For batches prefer `batch_run` (early exit, both
+  backends)."""
   if kind not in KINDS:
     raise ValueError(f"unknown primitive {kind!r}; valid: {', '.join(KINDS)}")
   if loop not in ("while", "scan"):
@@ -161,7 +169,7 @@ def run(world, state, action: dict, kind: str = "pick_place",
                                (state, c0))
   else:
     (st, c), _ = jax.lax.scan(lambda x, _: (_tick(world, cfg, kind, plan, *x, freeze=True), None),
-                              (state, c0), None, length=cfg.max_steps)
+                              (state, c0), None, length=step_limit(cfg, KIND_IDS[kind]))
   return _finish(world, cfg, plan, state, st, c)
 
 
