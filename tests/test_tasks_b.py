@@ -30,6 +30,10 @@ STEPS = {"novel_adj_and_noun": (1, 3, 1.04), "twist": (1, 2, 1.6), "follow_motio
          "sweep_without_touching": (2, 9, 3.7), "same_texture": (2, 2, 2.0),
          "same_shape": (2, 3, 2.03), "manipulate_old_neighbor": (2, 2, 2.0),
          "pick_in_order_then_restore": (3, 4, 3.0)}
+# Deviations that take more steps than the peer's max: task 13's turn-clear pushes (the oracle's
+# `traverse_is_clear`: a lane push out and back first) take up to 10 (15 of 1000 kinematic L4
+# episodes, seed 7; mean 3.95).
+STEPS_MAX = {"sweep_without_touching": 10}
 FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
@@ -100,6 +104,7 @@ def test_kinematic_oracle_success_and_steps(run):
   assert succ.mean() >= 0.95, succ.mean()
   steps = np.asarray(run["r"]["steps"])[ok & np.asarray(run["r"]["success"])]
   lo, hi, mean = STEPS[run["name"]]
+  hi = STEPS_MAX.get(run["name"], hi)
   assert steps.min() >= lo and steps.max() <= min(hi, run["cfg"].oracle_max_steps), np.bincount(
       steps)
   assert abs(steps.mean() - mean) <= 0.25 * mean, steps.mean()
@@ -427,6 +432,35 @@ def test_sweep_all_needs_every_block(run):
   for k in range(n - 1):
     assert env.put(2 + k, [mid, -0.1 + 0.05 * k]).step() == (False, False)
   assert env.put(2 + n - 1, [mid, 0.1]).step() == (True, False)
+
+
+def test_touching_oracle_turns_clear_of_the_block_it_pushed(run):
+  """Task 13: after the lane push along -x (the block stops CARRY_SHORT before (0.37, Y_LANE),
+  or, turned, its reach from the blade), the next push turns the blade off that block: the router's
+  straight push into the rectangle takes the 5 cm blade over it (the H200's flung blocks)."""
+  _only(run, "sweep_without_touching")
+  from vimajax.tasks import sweep_push
+  t13 = run["task"].module
+  env = Env(run, _find(run, lambda e: int(e.params[0]) == 1))
+  lane_target = np.array([0.37, sweeps.Y_LANE], np.float32)
+  west = np.array([-1.0, 0.0], np.float32)
+  for yaw in (0.0, 0.5):
+    q = np.asarray(base.quat_of_yaw(yaw))
+    reach = float(sweep_push.footprint_reach(jnp.asarray(q)[None], jnp.asarray(west))[0])
+    for stop in (sweep_push.CARRY_SHORT, sweep_push.PUSH_SHORT - sweeps.BLADE_HALF_THICK - reach):
+      env.put(2, lane_target - stop * west, yaw)
+      pos, quat = jnp.asarray(env.pos), jnp.asarray(env.quat)
+      match, dirs = t13.last_push(pos[2, :2], quat[2])
+      assert bool(match.any())
+      np.testing.assert_allclose(np.asarray(dirs[jnp.argmax(match)]), west, atol=1e-3)
+      a = run["task"].oracle(None, env.ep, env.state, pos, quat)
+      gap = sweep_push.blade_traverse_gap(pos[2, :2], quat[2], jnp.asarray(west),
+                                          a.pose0_position, a.pose1_position)
+      assert float(gap) > t13.TRAVERSE_MARGIN, (yaw, stop, a)
+      router = jnp.array([0.39, 0.0])  # a ~90 deg turn: over the block for some nearby last push
+      assert not bool(t13.traverse_is_clear(env.ep, pos, quat, 2, router))
+  env.put(2, [0.70, 0.05], 0.3)  # where no push ends: not pushed last
+  assert not bool(t13.last_push(jnp.asarray(env.pos[2, :2]), jnp.asarray(env.quat[2]))[0].any())
 
 
 def test_sweep_geometry_matches_spec(run):

@@ -178,24 +178,31 @@ def phase_target_13(xy):
 # Candidate targets of the task 13 oracle per phase (index 0 is replaced by the router's target).
 # Phase 1: (x, y) offsets from (X_1, Y_LANE); phase 2: x, and y offset from Y_LANE (row 1: the
 # block's own |y|); phase 3: points in the rectangle. y is mirrored to the block's side.
+# Rows 12-15 of each phase turn the blade at most ~70 deg from the push before it (the oracle's
+# `prefer`, task 13's `traverse_is_clear`): phase 1 back toward the robot (-x) as it goes out, so
+# the phase-2 push along -x turns less than 90 deg; phase 2 out and back; phase 3 diagonally in
+# (-x and toward y = 0), 50-65 deg from the phase-2 push along -x.
 X_1 = (X_14 + 0.75) / 2
 _OFF_1 = ((0, 0), (0, .04), (0, .08), (0, .02), (.04, 0), (.04, .04), (-.03, .04), (0, .06),
-          (.04, .08), (-.03, .08), (.08, .04), (.08, 0))
+          (.04, .08), (-.03, .08), (.08, .04), (.08, 0),
+          (-.05, 0), (-.07, .02), (-.05, .04), (-.09, .04))
 _X_2 = ((0.37, 0), (0.37, 0), (0.33, 0), (0.37, .04), (0.35, 0), (0.35, .02), (0.33, .04),
-        (0.39, 0), (0.39, .04), (0.31, 0), (0.35, .06), (0.37, .02))
+        (0.39, 0), (0.39, .04), (0.31, 0), (0.35, .06), (0.37, .02),
+        (0.45, .08), (0.47, .12), (0.43, .10), (0.41, .06))
 CANDIDATES_13 = (
     np.array([[X_1 + dx, Y_LANE + dy] for dx, dy in _OFF_1], np.float32),
     np.array([[x, Y_LANE + dy] for x, dy in _X_2], np.float32),
     np.array([[0.39, 0.0], [0.39, -0.05], [0.36, 0.0], [0.42, 0.0], [0.35, 0.0], [0.43, 0.0],
               [0.35, -0.05], [0.43, -0.05], [0.35, 0.04], [0.39, 0.04], [0.43, 0.04],
-              [0.39, -0.09]], np.float32))
+              [0.39, -0.09],
+              [0.32, 0.09], [0.33, 0.07], [0.34, 0.05], [0.35, 0.08]], np.float32))
 
 
 def phase_candidates_13(xy):
   """Router targets plus alternatives that keep the phase logic (for `choose_push`): phase 1
   lanes further out and further along x, phase 2 straight along the block's own y or wider lanes
-  and other x, phase 3 points spread over the rectangle (`CANDIDATES_13`: 12 per phase, so that a
-  push ending clear of the other blocks exists). Returns (targets [12, 2], priority = phase [],
+  and other x, phase 3 points spread over the rectangle (`CANDIDATES_13`: 16 per phase, so that a
+  push ending clear of the other blocks exists). Returns (targets [16, 2], priority = phase [],
   VIMA's [2])."""
   sgn = jnp.where(xy[1] < 0, -1.0, 1.0)
   ph = phase_13(xy)

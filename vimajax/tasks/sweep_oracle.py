@@ -62,7 +62,7 @@ def push_is_clean(episode, obj_pos, obj_quat, slot, target, pending_slots, num_s
 
 
 def choose_push(episode, state, obj_pos, obj_quat, candidates_fn, avoid_collateral: bool,
-                clearance: float = 0.0, margin: float = 0.0):
+                clearance: float = 0.0, margin: float = 0.0, prefer=None):
   """The block the oracle pushes and its push target.
 
   candidates_fn: block xy [2] -> (targets [K, 2], priority [], VIMA's push target [2]).
@@ -70,6 +70,9 @@ def choose_push(episode, state, obj_pos, obj_quat, candidates_fn, avoid_collater
   With it (deviation), blocks are ranked by priority (higher first; e.g. the router's phase, so a
   block on its way is finished first) and then goal order, and the first (block, target) whose
   push `push_is_clean` (with `clearance`, `margin`) is taken; if none is clean, VIMA's choice.
+  prefer(episode, obj_pos, obj_quat, slot, target) -> bool [] (optional): among the clean pushes,
+  blocks with a preferred one come first and take their first preferred target (task 13: the
+  blade's move to the start does not pass over the block it has just pushed).
   Returns (slot [], target [2]).
   """
   g = episode.goals
@@ -84,14 +87,21 @@ def choose_push(episode, state, obj_pos, obj_quat, candidates_fn, avoid_collater
     targets, prio, _ = candidates_fn(obj_pos[s, :2])
     clean = jax.vmap(lambda t: push_is_clean(episode, obj_pos, obj_quat, s, t, pending_slots,
                                              clearance=clearance, margin=margin))(targets)
-    return targets, prio, clean
+    if prefer is None:
+      return targets, prio, clean, clean
+    return targets, prio, clean, clean & jax.vmap(
+        lambda t: prefer(episode, obj_pos, obj_quat, s, t))(targets)
 
-  targets, prio, clean = jax.vmap(per_goal)(jnp.arange(g.obj.shape[0]))  # [G,K,2], [G], [G,K]
+  # targets [G, K, 2], prio [G], clean and liked [G, K]
+  targets, prio, clean, liked = jax.vmap(per_goal)(jnp.arange(g.obj.shape[0]))
   usable = clean & state.remaining[:, None]
+  liked = liked & usable
+  has_liked = jnp.any(liked, -1)
   num_g = g.obj.shape[0]
-  score = jnp.where(jnp.any(usable, -1), prio * num_g - jnp.arange(num_g), -jnp.inf)
+  rank = prio * num_g - jnp.arange(num_g) + jnp.where(has_liked, 4.0 * num_g, 0.0)
+  score = jnp.where(jnp.any(usable, -1), rank, -jnp.inf)
   gi = jnp.argmax(score)
-  ki = jnp.argmax(usable[gi])
+  ki = jnp.argmax(jnp.where(has_liked[gi], liked[gi], usable[gi]))
   found = jnp.any(usable)
   slot = jnp.where(found, g.obj[gi], first)
   fallback = candidates_fn(obj_pos[first, :2])[2]
@@ -103,13 +113,14 @@ def to_action(start_xy, target_xy) -> base.Action:
 
 
 def make_oracle(candidates, avoid_collateral: bool = True, clearance: float = 0.0,
-                margin: float = 0.0, start=None):
+                margin: float = 0.0, start=None, prefer=None):
   """A sweep task's oracle: candidates(episode) -> candidates_fn of `choose_push`.
-  start(episode, obj_pos, obj_quat, slot, target) -> pose0 xy [2]; None: the block centre (VIMA)."""
+  start(episode, obj_pos, obj_quat, slot, target) -> pose0 xy [2]; None: the block centre (VIMA).
+  prefer: see `choose_push`."""
   def oracle(key, episode, state, obj_pos, obj_quat) -> base.Action:
     del key
     s, t = choose_push(episode, state, obj_pos, obj_quat, candidates(episode), avoid_collateral,
-                       clearance, margin)
+                       clearance, margin, prefer)
     pose0 = obj_pos[s, :2] if start is None else start(episode, obj_pos, obj_quat, s, t)
     return to_action(pose0, t)
   return oracle

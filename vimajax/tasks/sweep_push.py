@@ -93,3 +93,40 @@ def checked_push(obj_pos, obj_quat, movable, pose0_xy, pose1_xy, state, check,
   traj = kinematic_push(obj_pos, movable, pose0_xy, pose1_xy, num_sub)
   state = jax.lax.fori_loop(0, num_sub, lambda j, s: check(s, traj[j], obj_quat), state)
   return traj[-1], state
+
+
+END_BACKOFF = 0.006  # the blade backs off this far along -d after a push, before it lifts
+
+
+def blade_footprint_gap(blade_xy, blade_dir, block_xy, block_quat, num_u: int = 11):
+  """Least xy gap [] between the blade (a 5 cm segment across the push direction `blade_dir` [2],
+  centred on blade_xy [2], minus its half thickness) and one block's turned square footprint
+  (centre block_xy [2], MuJoCo quaternion block_quat [4]). < 0: the blade is over the block."""
+  across = jnp.stack([-blade_dir[1], blade_dir[0]])
+  pts = blade_xy + jnp.linspace(-BLADE_HALF_WIDTH, BLADE_HALF_WIDTH, num_u)[:, None] * across
+  axes = quat_rotate(block_quat[None, :], jnp.eye(3, dtype=jnp.float32)[:2])[:, :2]  # [2, 2]
+  axes = axes / jnp.maximum(jnp.linalg.norm(axes, axis=-1, keepdims=True), 1e-9)
+  q = jnp.abs((pts - block_xy) @ axes.T) - BLOCK_HALF  # [U, 2] beyond each face
+  dist = jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1) + jnp.minimum(q.max(-1), 0.0)
+  return dist.min() - BLADE_HALF_THICK
+
+
+def blade_traverse_gap(block_xy, block_quat, prev_dir, pose0_xy, pose1_xy, num_t: int = 24):
+  """Least xy gap [] between the blade and one block while the blade moves from where a push of
+  that block along prev_dir [2] left it (its face END_BACKOFF behind the block's turned footprint,
+  across prev_dir) to the start of the push pose0 -> pose1 (PUSH_BACKOFF behind pose0, face
+  across it): centre and yaw linear in between (the primitive's joint blend, approximated), the
+  yaw turned the shorter way (the blade is symmetric). The move is made at the retreat height,
+  ~3 cm over the blocks; < 0 means the blade passes over the block in xy."""
+  d = push_direction(pose0_xy, pose1_xy)
+  behind = footprint_reach(block_quat[None], prev_dir)[0] + BLADE_HALF_THICK + END_BACKOFF
+  c0, c1 = block_xy - behind * prev_dir, pose0_xy - PUSH_BACKOFF * d
+  a0, a1 = jnp.arctan2(prev_dir[1], prev_dir[0]), jnp.arctan2(d[1], d[0])
+  turn = jnp.mod(a1 - a0 + jnp.pi / 2, jnp.pi) - jnp.pi / 2
+
+  def gap(t):
+    a = a0 + t * turn
+    return blade_footprint_gap(c0 + t * (c1 - c0), jnp.stack([jnp.cos(a), jnp.sin(a)]), block_xy,
+                               block_quat)
+
+  return jax.vmap(gap)(jnp.linspace(0.0, 1.0, num_t)).min()

@@ -21,7 +21,10 @@ did not reproduce them, 240 of 240 succeeded). 44 of the 45 were the turn onto a
 (`push_start`), so pose0 now lies up to 2 cm behind the block centre (not yet run on a GPU). The
 45th (attempt 935) was a turned pending block 4.4 cm beside the push line, clipped and dragged
 onto the line: clean pushes now use turned footprints (`sweep_push.footprint_reach`), and the
-replayed step-1 state of that miss now gets the target (0.37, -0.234), not (0.37, -0.194).
+replayed step-1 state of that miss now gets the target (0.37, -0.234), not (0.37, -0.194). The
+H200 then measured 94.2% (58 failures): 57 were the block just pushed flung out of the workspace
+by the blade's move to the next start (a ~90 deg turn over it, not the descent), so the oracle
+now prefers pushes whose move stays clear of it (`traverse_is_clear`, not yet run on a GPU).
 """
 from __future__ import annotations
 
@@ -29,9 +32,10 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from vimajax.layout import SPATULA
-from vimajax.tasks import base, sweep_oracle, sweep_push, sweeps
+from vimajax.tasks import base, sweep_geometry, sweep_oracle, sweep_push, sweeps
 
 NAME = "sweep_without_touching"
 EE = SPATULA
@@ -76,8 +80,10 @@ LINE_MARGIN = 0.03
 # (router phase 1 -> 2 and 2 -> 3) the blade arrives across the block from its last end, 2.5-4 cm
 # from the centre, lands on it and flings it 15-40 cm out of the workspace: 44 of the H100's 45
 # misses (MJX-Warp, 1000 L4 episodes, seed 7). 2 cm more puts the face >= 2.75 cm from the centre
-# even 1 cm early.
-START_BACKOFFS = (0.02, 0.015, 0.01, 0.005, 0.0)
+# even 1 cm early. (The H200 then lost 57 of 1000 the same way: the cause was the blade's move to
+# the start, not its descent; see `traverse_is_clear`. 4 cm keeps the blade's turn off the block
+# for turns up to ~70 deg in `sweep_push.blade_traverse_gap`.)
+START_BACKOFFS = (0.04, 0.03, 0.02, 0.015, 0.01, 0.005, 0.0)
 
 
 def push_start(episode, obj_pos, obj_quat, slot, target):
@@ -101,7 +107,67 @@ def push_start(episode, obj_pos, obj_quat, slot, target):
   return centre - backoffs[jnp.argmax(ok)] * d
 
 
-oracle = sweep_oracle.make_oracle(_candidates, True, CLEARANCE, LINE_MARGIN, start=push_start)
+# Deviation: prefer pushes whose approach does not take the blade over the block it has just
+# pushed. The oracle keeps no memory, so `last_push` reads the last push off the state: a pushed
+# block stops CARRY_SHORT (3.25 cm) before its target, so a block ~that far from one of the oracle's
+# targets was pushed toward it, with the blade END_BACKOFF behind it. In MJX-Warp on the
+# H200 (1000 L4 episodes, seed 7, oracle of 9b4f875) 57 of the 58 misses were this block flung
+# 18-50 cm (out of the workspace) on the next push, along the blade's move to the new start: a
+# ~90 deg turn on it (47 lane -> rectangle, 10 front -> lane), where the linear blend of centre and
+# yaw takes the 5 cm blade over the block (`sweep_push.blade_traverse_gap` < 0 in all 58, and in
+# all 45 of the H100's). The kinematic run of the same episodes (CPU) has 1333 such moves over the
+# block just pushed and 804 clear of it (none of the GPU misses), 270 over another block (1 miss).
+# With this preference (and the rows 12-15 of `CANDIDATES_13`) 160 moves over the block just
+# pushed are left (kinematic, same episodes).
+LAST_PUSH_TOL = 0.004  # m: a just-pushed block's distance to its target is this near the model's
+LAST_PUSH_KEEP = 2  # fits kept: two targets 2 cm apart can both fit (then both are checked)
+TRAVERSE_MARGIN = 0.003  # m: least xy gap between the blade's move and the block
+MIN_TRAVEL = 0.05  # m: a preferred push moves its block this far (a block at its target stays)
+# rad: the last push's direction is read off 3 cm of travel, and a few mm of sideways slide in
+# physics turn it (H200 Records: 0.2 cm median, 0.7 cm 95th pct, 4-12 deg); near 90 deg that
+# flips the way the primitive turns the blade (the shorter way), so the move must also be clear
+# for directions 8 deg off (15 deg left 214 moves over the block in the kinematic run, 0 deg 105).
+DIR_SLACK = np.array([-0.14, 0.0, 0.14], np.float32)
+_ALL_TARGETS = np.concatenate([np.concatenate([c, c * np.float32([1, -1])])
+                               for c in sweep_geometry.CANDIDATES_13])
+
+
+def last_push(block_xy, block_quat):
+  """Which of the oracle's targets (any phase, either side, or straight along the block's own y)
+  the last push of the block at block_xy [2] may have gone to, if it was pushed last: the
+  LAST_PUSH_KEEP best fits as (match [K], directions [K, 2]). Its distance to the target is
+  CARRY_SHORT (the kinematic push) or, in physics, PUSH_SHORT - BLADE_HALF_THICK - its turned
+  reach along the push (H200 Records: within -0.1..+0.2 cm of that for 5-95% of pushes)."""
+  own = jnp.stack([jnp.float32(sweep_geometry.CANDIDATES_13[1][0, 0]), block_xy[1]])
+  targets = jnp.concatenate([jnp.asarray(_ALL_TARGETS), own[None]])
+  dirs = jax.vmap(lambda t: sweep_push.push_direction(block_xy, t))(targets)
+  gap = jnp.linalg.norm(targets - block_xy, axis=-1)
+  reach = jax.vmap(lambda d: sweep_push.footprint_reach(block_quat[None], d)[0])(dirs)
+  physics = sweep_push.PUSH_SHORT - sweep_push.BLADE_HALF_THICK - reach
+  miss = jnp.minimum(jnp.abs(gap - physics), jnp.abs(gap - sweep_push.CARRY_SHORT))
+  best = jnp.argsort(miss)[:LAST_PUSH_KEEP]
+  return miss[best] < LAST_PUSH_TOL, dirs[best]
+
+
+def traverse_is_clear(episode, obj_pos, obj_quat, slot, target):
+  """Whether the push of block `slot` to `target` moves it at least MIN_TRAVEL and the blade,
+  moving from where the last push left it to the start of this push, stays TRAVERSE_MARGIN clear
+  of that block in xy, for every last push `last_push` finds (none: the block was not pushed
+  last), and for those directions turned by DIR_SLACK. bool []."""
+  match, dirs = last_push(obj_pos[slot, :2], obj_quat[slot])
+  pose0 = push_start(episode, obj_pos, obj_quat, slot, target)
+  c, s = jnp.cos(DIR_SLACK), jnp.sin(DIR_SLACK)
+  turned = jnp.stack([c[None] * dirs[:, :1] - s[None] * dirs[:, 1:],
+                      s[None] * dirs[:, :1] + c[None] * dirs[:, 1:]], -1)  # [K, R, 2]
+  gaps = jax.vmap(jax.vmap(lambda d: sweep_push.blade_traverse_gap(
+      obj_pos[slot, :2], obj_quat[slot], d, pose0, target)))(turned)
+  clear = jnp.all(gaps > TRAVERSE_MARGIN, -1)
+  travel = jnp.linalg.norm(target - obj_pos[slot, :2]) - sweep_push.CARRY_SHORT
+  return (travel >= MIN_TRAVEL) & jnp.all(~match | clear)
+
+
+oracle = sweep_oracle.make_oracle(_candidates, True, CLEARANCE, LINE_MARGIN, start=push_start,
+                                  prefer=traverse_is_clear)
 
 
 oracle_vima = sweep_oracle.make_oracle(_candidates, False)  # VIMA's: the first pending goal's block
