@@ -88,6 +88,9 @@ def _report(row, cfg, name, ok, steps, ep, ey, throughput=None) -> None:
   row(f"pick_place max steps{tag}", float(steps.max()), "steps", c)
   row(f"pick_place p99 steps{tag}", float(np.quantile(steps, 0.99)), "steps", c)
   row(f"pick_place share over 200 steps{tag}", 100.0 * float((steps > 200).mean()), "%", c)
+  # With max_steps <= 200 no trial can exceed 200: the ones cut at the bound show here.
+  row(f"pick_place share at the step bound{tag}", 100.0 * float((steps >= cfg["max_steps"]).mean()),
+      "%", c)
   if name:
     row("pick_place p99 position error", 1000.0 * float(np.quantile(ep, 0.99)), "mm", c)
     row("pick_place p99 yaw error", float(np.degrees(np.quantile(ey, 0.99))), "deg", c)
