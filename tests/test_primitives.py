@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from vimajax import kinematics as kin
 from vimajax import layout as L
 from vimajax import primitives as P
 from vimajax import world as W
@@ -240,7 +241,8 @@ def push_batch(world):
   state = world.batch_reset(lay)
   out, info = jax.jit(lambda s, a: P.batch_run(world, s, a, "push"))(state, act)
   pos, _ = jax.jit(jax.vmap(world.object_poses))(out)
-  return jax.device_get(info), np.asarray(pos)[:, 0]
+  ctrl_tip, _ = jax.jit(jax.vmap(kin.fk_tool_tip))(out.data.ctrl)
+  return jax.device_get(info), np.asarray(pos)[:, 0], np.asarray(ctrl_tip)
 
 
 def _push_ok(info, pos, i):
@@ -258,7 +260,7 @@ def _push_ok(info, pos, i):
 
 
 def test_push_moves_a_small_block_along_the_segment(push_batch):
-  info, pos = push_batch
+  info, pos, _ = push_batch
   bad = [i for i in range(N) if i not in OBLIQUE and not _push_ok(info, pos, i)]
   assert not bad, bad
 
@@ -266,14 +268,23 @@ def test_push_moves_a_small_block_along_the_segment(push_batch):
 def test_push_oblique(push_batch):
   """Needs isotropic friction: with the pyramidal cones the scene had before (mjcf/scene.xml),
   ground friction pulled the block towards a world axis, 1.8-2.9 cm off a 16 deg line."""
-  info, pos = push_batch
+  info, pos, _ = push_batch
   bad = [i for i in OBLIQUE if not _push_ok(info, pos, i)]
   assert not bad, bad
 
 
 def test_push_within_the_step_budget(push_batch):
-  info, _ = push_batch
+  info, _, _ = push_batch
   assert np.all(info.steps <= 200), info.steps  # issue 3 step budget
+
+
+def test_push_ends_with_its_joint_reference_at_the_retreat_height(push_batch):
+  """The push's last ctrl is where the next primitive's approach blend starts (its q_start): it
+  must be the retreat pose, free of feed-forward. Ending on the lift's braking step left it ~2.5 cm
+  below the tip, and the next move dipped the blade to ~1 cm over the block just pushed."""
+  _, pos, ctrl_tip = push_batch
+  z_ret = pos[:, 2] + _size("small block")[2] / 2 + P.PrimitiveConfig().retreat
+  assert np.all(np.abs(ctrl_tip[:, 2] - z_ret) < 0.003), (ctrl_tip[:, 2], z_ret)
 
 
 @pytest.mark.slow  # MJX-JAX compile: 3-10 min on the shared 2-core CPU (seconds once cached)

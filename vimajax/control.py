@@ -174,7 +174,12 @@ def _control_push(cfg: PrimitiveConfig, plan: Plan, c: Ctrl, sn: Sense):
   f_back = 1.0 - jnp.minimum(cfg.push_backoff, length) / jnp.maximum(length, 1e-6) * _minjerk(
       (c.t + 1.0) / cfg.backoff_steps)
   qc = _seg_at(plan, f_back) + _at_height(cfg, plan.col1, zc) - _at_height(cfg, plan.col1, floor)
-  finished = (c.z >= z_ret - 1e-4) & (sn.speed < cfg.settle_speed) & (c.t >= 2)
+  # Ends only once the reference has stood still for two steps: the last ctrl then carries no
+  # velocity / acceleration feed-forward. The next primitive blends from that ctrl (its q_start);
+  # ending on the lift's braking step left it ~2.5 cm below the tip, and the next approach dipped
+  # the blade to ~1 cm over the block just pushed.
+  ref_still = jnp.abs(c.vz) < cfg.push_still_vz
+  finished = (c.z >= z_ret - 1e-4) & ref_still & (sn.speed < cfg.settle_speed) & (c.t >= 2)
 
   st = c.stage
   ctrl = jnp.where(st == ST_APPROACH, qa, jnp.where(st == ST_CARRY, qp, qc))
