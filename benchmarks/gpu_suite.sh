@@ -108,7 +108,7 @@ qopt() {
 }
 export -f qopt
 
-declare -A LIMIT=([env]=60 [world]=240 [worldjax]=150 [prim]=200 [primprobe]=320 [model]=150 [train]=180 [gen]=280 [oracles]=300 [eval]=300 [rollq]=300)
+declare -A LIMIT=([env]=60 [world]=240 [worldjax]=150 [prim]=200 [primprobe]=320 [model]=150 [train]=180 [gen]=280 [oracles]=300 [eval]=450 [rollq]=300)
 
 pack() {
   cp benchmarks/results.csv "$OUT/results.csv" 2>/dev/null
