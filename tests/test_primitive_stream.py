@@ -21,12 +21,12 @@ from vimajax.primitive_stream import stream_run
 
 NUM_SLOTS, N = 3, 3
 NAN_TRIAL = 5  # taken by a refill, mid-stream
-LANES, REFILL_EVERY = 2, 50  # the default tests' stream: rare refills through fewer lanes than N
+LANES, REFILL_EVERY = 2, 51  # the default tests' stream: rare refills through fewer lanes than N
 
 # (object, spawn xy, spawn yaw, place xy, tool yaw at pick, tool yaw at place): different types
 # and turns, so the slots end at different steps and trials move between them.
-# Steps (measured): 149, 142, 143, 162, 164, 0. The first three slots all end in steps 101-149:
-# the refill then has 3 ended slots for 2 lanes (one waits, `LANES`), and the next (step 150) has
+# Steps (measured): 150, 143, 144, then ~163, 0. The first three slots all end in steps 103-152:
+# the refill then has 3 ended slots for 2 lanes (one waits, `LANES`), and the next (step 153) has
 # 1 ended slot for 2 lanes (the unused lane is dropped). test_stream_matches_lockstep_batches
 # checks these conditions on the steps.
 TRIALS = [

@@ -134,6 +134,16 @@ def test_pick_place_carries_each_type_to_the_commanded_pose(pick_batch):
   _check_picks(info, pos, quat)
 
 
+def test_pick_place_ends_with_its_joint_reference_at_the_tip(world, pick_batch):
+  """As the push's: the last ctrl is where the next primitive's blend starts; it must be the pose
+  the arm stands in, free of the lift's braking feed-forward (which left it 1.5-2.4 cm low)."""
+  _, out, _, _, _ = pick_batch
+  ctrl_tip, _ = jax.jit(jax.vmap(kin.fk_tool_tip))(out.data.ctrl)
+  tip = jax.jit(jax.vmap(lambda s: world.tool_tip_pose(s)[0]))(out)
+  gap = np.abs(np.asarray(ctrl_tip)[:len(PICKS), 2] - np.asarray(tip)[:len(PICKS), 2])
+  assert np.all(gap < 0.004), gap
+
+
 def test_out_of_bounds_action_is_clipped(pick_batch):
   _, _, info, pos, _ = pick_batch
   i = len(PICKS)

@@ -95,7 +95,9 @@ def _control_pick_place(cfg: PrimitiveConfig, plan: Plan, c: Ctrl, sn: Sense):
   sc = _minjerk(c.u)
   qc = (1 - sc) * _at_height(cfg, plan.col0, zc) + sc * _at_height(cfg, plan.col1, zc)
   still_c = (sn.speed < cfg.settle_speed) | (c.steps >= cfg.settle_deadline)
-  finished = (c.z >= z_ret - 1e-4) & still_c & (c.t >= 2)
+  # As the push's: the last ctrl (the next primitive's q_start) must carry no feed-forward; ending
+  # on the lift's braking step left it 1.5-2.4 cm below the tip (5 of the 7 test pick-places).
+  finished = (c.z >= z_ret - 1e-4) & (jnp.abs(c.vz) < cfg.still_vz) & still_c & (c.t >= 2)
 
   st = c.stage
   qp = _at_height(cfg, plan.col1, c.z)
@@ -178,7 +180,7 @@ def _control_push(cfg: PrimitiveConfig, plan: Plan, c: Ctrl, sn: Sense):
   # velocity / acceleration feed-forward. The next primitive blends from that ctrl (its q_start);
   # ending on the lift's braking step left it ~2.5 cm below the tip, and the next approach dipped
   # the blade to ~1 cm over the block just pushed.
-  ref_still = jnp.abs(c.vz) < cfg.push_still_vz
+  ref_still = jnp.abs(c.vz) < cfg.still_vz
   finished = (c.z >= z_ret - 1e-4) & ref_still & (sn.speed < cfg.settle_speed) & (c.t >= 2)
 
   st = c.stage

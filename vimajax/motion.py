@@ -59,7 +59,7 @@ class PrimitiveConfig:
   push_brake: float = 10.0  # m/s^2: braking towards the next object ahead
   push_backoff: float = 0.006  # m the blade backs off along -d at the end, before it lifts
   backoff_steps: int = 6
-  push_still_vz: float = 0.01  # m/s: the retreat ends once its commanded z has stopped
+  still_vz: float = 0.01  # m/s: a retreat (push or pick-place) ends once its commanded z has stopped
   touch_gap: float = 0.004  # m: an object nearer than this to the blade counts as being pushed
   blade_half_width: float = 0.025
   blade_half_thickness: float = 0.0025
