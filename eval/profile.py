@@ -134,18 +134,6 @@ def format_breakdown(level: str, b: dict) -> str:
           f"steps {b['agent_steps']})")
 
 
-def _timed(fn, *args, reps: int):
-  """(output, first-call seconds (compile included), seconds per further call)."""
-  import jax
-  t = time.perf_counter()
-  out = jax.block_until_ready(fn(*args))
-  first = time.perf_counter() - t
-  t = time.perf_counter()
-  for _ in range(reps):
-    out = jax.block_until_ready(fn(*args))
-  return out, first, (time.perf_counter() - t) / reps
-
-
 def probe_tick(taskset, policy, executor, observer, episodes, prompts, keys, *,
                include_oracle_goals: bool = False, physics: bool = False, reps: int = 3) -> dict:
   """Device time of a tick's parts on one batch [B] (B = the rollout's num_envs), each part its
@@ -159,6 +147,7 @@ def probe_tick(taskset, policy, executor, observer, episodes, prompts, keys, *,
   import jax.numpy as jnp
   from vimajax import rollout as R
   from vimajax.policy import Obs
+  from benchmarks.timing import timed
   from vimajax.tasks.base import clip_action
   ex = R.prepared_executor(taskset, executor)
   n = episodes.task_id.shape[0]
@@ -166,7 +155,7 @@ def probe_tick(taskset, policy, executor, observer, episodes, prompts, keys, *,
   res = {}
 
   def put(name, fn, *args):
-    out, first, per = _timed(jax.jit(fn), *args, reps=reps)
+    out, first, per = timed(jax.jit(fn), *args, reps=reps)
     res[name] = dict(first_s=round(first, 3), ms=round(1e3 * per, 3))
     return out
 
