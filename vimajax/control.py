@@ -176,7 +176,7 @@ def _control_push(cfg: PrimitiveConfig, plan: Plan, c: Ctrl, sn: Sense):
   f_back = 1.0 - jnp.minimum(cfg.push_backoff, length) / jnp.maximum(length, 1e-6) * _minjerk(
       (c.t + 1.0) / cfg.backoff_steps)
   qc = _seg_at(plan, f_back) + _at_height(cfg, plan.col1, zc) - _at_height(cfg, plan.col1, floor)
-  # Ends only once the reference has stood still for two steps: the last ctrl then carries no
+  # Ends only once the commanded z has stopped (|vz| < still_vz): the last ctrl then carries no
   # velocity / acceleration feed-forward. The next primitive blends from that ctrl (its q_start);
   # ending on the lift's braking step left it ~2.5 cm below the tip, and the next approach dipped
   # the blade to ~1 cm over the block just pushed.
