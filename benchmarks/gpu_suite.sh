@@ -33,34 +33,40 @@ stage_world() {
     ${RENDER_PROFILE:+--render-profile}
 }
 stage_worldjax() { python3 -m benchmarks.world --backend jax --num-envs "${WORLDJAX_ENVS:-1024,4096}" --render none; }
-# After primprobe, PRIM_MODE and PRIM_GRAPH default to its pick (/tmp/prim_choice).
+# After primprobe, PRIM_MODE, PRIM_GRAPH, PRIM_LANES and PRIM_ROUNDS default to its pick
+# (/tmp/prim_choice: "<graph> <mode> <lanes> <rounds 0|1>").
 stage_prim() {
-  read -r pick_graph pick_mode pick_lanes < <(cat /tmp/prim_choice 2>/dev/null || echo "auto stream auto")
-  local lanes=${PRIM_LANES:-${pick_lanes:-auto}}
+  read -r pick_graph pick_mode pick_lanes pick_rounds < <(cat /tmp/prim_choice 2>/dev/null || echo "auto stream auto 0")
+  local lanes=${PRIM_LANES:-${pick_lanes:-auto}} rounds=${PRIM_ROUNDS:-${pick_rounds:-0}}
   python3 -m benchmarks.primitives --backend warp --num-envs "${PRIM_ENVS:-4096}" \
     --trials "${PRIM_TRIALS:-1000}" --max-seconds "${PRIM_SECONDS:-150}" \
     --mode "${PRIM_MODE:-$pick_mode}" --graph-mode "${PRIM_GRAPH:-$pick_graph}" \
-    $([ "$lanes" != auto ] && echo --lanes "$lanes")
+    $([ "$lanes" != auto ] && echo --lanes "$lanes") $([ "$rounds" = 1 ] && echo --rounds)
 }
 # The stream runner on the H100 (2026-12-14) did not finish 21,000 trials in 100 s, against ~1 s
-# per 200-step lockstep batch: time a short stream under each CUDA-graph capture mode (suspect:
-# Warp's default captures anew whenever the buffer addresses change), then one lockstep type.
-# The fastest stream probe's graph mode (else lockstep) goes to /tmp/prim_choice, which the prim
-# stage uses unless PRIM_MODE / PRIM_GRAPH are set. The other stages keep VIMAJAX_GRAPH_MODE (their
-# lockstep rollouts ran with the default capture on the H100).
+# per 200-step lockstep batch. Time a short stream (PROBE_TRIALS per type, PROBE_LIMIT s each)
+# under each CUDA-graph capture mode of PROBE_GRAPHS (suspect 1: Warp's default captures anew
+# whenever the buffer addresses change; the staged modes capture once over staging buffers), then
+# PROBE_EXTRA: "lanes" = refills reset all slots as one world-sized batch (suspect 2: a reset
+# batch smaller than the world's nworld inside the loop), "rounds" = the same without the
+# lax.cond (suspect 3), "lockstep" = one lockstep type for reference. The fastest stream probe
+# (else lockstep) goes to /tmp/prim_choice, which the prim stage uses unless PRIM_* are set. The
+# other stages keep VIMAJAX_GRAPH_MODE (their lockstep rollouts ran with the default capture).
 stage_primprobe() {
   local since; since=$(wc -l < benchmarks/results.csv)
-  for g in ${PROBE_GRAPHS:-none jax warp}; do
+  local n=${PRIM_ENVS:-4096}
+  probe() {
     timeout -k 5 "${PROBE_LIMIT:-75}" python3 -m benchmarks.primitives --backend warp \
-      --num-envs "${PRIM_ENVS:-4096}" --trials "${PROBE_TRIALS:-200}" --max-seconds 60 --graph-mode "$g"
+      --num-envs "$n" --trials "${PROBE_TRIALS:-200}" --max-seconds 60 "$@"
+  }
+  for g in ${PROBE_GRAPHS:-warp_staged_ex jax none}; do probe --graph-mode "$g"; done
+  for x in ${PROBE_EXTRA:-rounds lanes lockstep}; do
+    case $x in
+      lanes) probe --lanes "$n" ;;
+      rounds) probe --lanes "$n" --rounds ;;
+      lockstep) probe --trials 4096 --types block --mode lockstep ;;
+    esac
   done
-  # one stream whose refills reset all slots as one world-sized batch (suspect 2: a reset batch
-  # smaller than the world's nworld inside the loop); its pick reads as "lanes" (pick_graph_mode)
-  timeout -k 5 "${PROBE_LIMIT:-75}" python3 -m benchmarks.primitives --backend warp \
-    --num-envs "${PRIM_ENVS:-4096}" --trials "${PROBE_TRIALS:-200}" --max-seconds 60 \
-    --lanes "${PRIM_ENVS:-4096}"
-  timeout -k 5 "${PROBE_LIMIT:-75}" python3 -m benchmarks.primitives --backend warp \
-    --num-envs "${PRIM_ENVS:-4096}" --trials 4096 --types block --mode lockstep --max-seconds 60
   python3 -m benchmarks.pick_graph_mode --since "$since" | tee /tmp/prim_choice
 }
 stage_model() {

@@ -113,7 +113,7 @@ def _outcome(name, pos, quat, info, xy1, yaw1, batch_of):
 
 def run(backend: str, num_envs: int, num_trials: int, types: list[str], seed: int = 0,
         max_seconds: float = float("inf"), mode: str = "stream", refill_every: int = 8,
-        graph_mode: str = "auto", lanes: int | None = None) -> dict:
+        graph_mode: str = "auto", lanes: int | None = None, rounds: bool = False) -> dict:
   """Runs the trials; appends rows; returns {type: success fraction} for the types run.
 
   The trials of type t are batches b = 0, num_envs, ... of `trials(fold_in(fold_in(key(seed), t),
@@ -126,7 +126,8 @@ def run(backend: str, num_envs: int, num_trials: int, types: list[str], seed: in
   --max-seconds, the warm-up call's outputs and time are the measurement (config timed_call
   "first"). `refill_every` / `lanes`: stream refill period and width (lanes None:
   `primitive_stream.default_lanes`; num_envs resets every slot at each refill, as one batch the
-  size of the world). `graph_mode`: WorldConfig.graph_mode (who captures the Warp kernels' CUDA
+  size of the world); `rounds`: stream_run's refill without a cond (refill_every ticks, then a
+  refill). `graph_mode`: WorldConfig.graph_mode (who captures the Warp kernels' CUDA
   graphs)."""
   if backend not in BACKENDS:
     raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
@@ -144,7 +145,7 @@ def run(backend: str, num_envs: int, num_trials: int, types: list[str], seed: in
       "primitives", metric, value, unit, backend=backend, num_envs=num_envs, config=c)
   batch = lambda t, b: trials(jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), t),
                                                  b), t, num_envs, world.ix.num_slots)
-  runner = _lockstep if mode == "lockstep" else functools.partial(_stream, lanes=lanes)
+  runner = _lockstep if mode == "lockstep" else functools.partial(_stream, lanes=lanes, rounds=rounds)
   rates = runner(world, cfg, row, batch, names, types, num_envs, num_trials, t_begin, max_seconds,
                  refill_every)
   print(f"[primitives] wall {time.perf_counter() - t_begin:.1f} s")
@@ -196,7 +197,7 @@ def _lockstep(world, cfg, row, batch, names, types, num_envs, num_trials, t_begi
 
 
 def _stream(world, cfg, row, batch, names, types, num_envs, num_trials, t_begin, max_seconds,
-            refill_every, lanes=None):
+            refill_every, lanes=None, rounds=False):
   from vimajax import primitive_stream as PS
   cat = lambda parts: jax.tree.map(lambda *x: jnp.concatenate(x), *parts)
   per_type = [cat([batch(names[n], b) for b in range(0, num_trials, num_envs)]) for n in types]
@@ -210,8 +211,10 @@ def _stream(world, cfg, row, batch, names, types, num_envs, num_trials, t_begin,
   lay, act = jax.tree.map(lambda x: x[order], (lay, act))
   lanes = PS.default_lanes(num_envs, refill_every) if lanes is None else lanes
   cfg = dict(cfg, refill_every=refill_every, lanes=lanes, objects=len(types))
+  if rounds:
+    cfg["rounds"] = True
   prim = jax.jit(lambda la, a: PS.stream_run(world, la, a, "pick_place", refill_every=refill_every,
-                                             lanes=lanes))
+                                             lanes=lanes, rounds=rounds))
   t0 = time.perf_counter()
   compiled = prim.lower(lay, act).compile()
   row("compile pick_place stream", time.perf_counter() - t0, "s", cfg)
@@ -255,12 +258,14 @@ def main():
   p.add_argument("--lanes", type=int, default=None,
                  help="stream: slots reset per refill (default: primitive_stream.default_lanes; "
                       "= --num-envs resets them all as one world-sized batch)")
-  p.add_argument("--graph-mode", default="auto", help="MJX-Warp CUDA graph capture: " +
+  p.add_argument("--rounds", action="store_true",
+                 help="stream: refill after every --refill-every ticks, without a cond")
+  p.add_argument("--graph-mode", default="auto", choices=GRAPH_MODES, help="MJX-Warp CUDA graph capture: " +
                  "|".join(GRAPH_MODES))
   a = p.parse_args()
   types = [t.strip() for t in a.types.split(",") if t.strip()] or default_types()
   run(a.backend, a.num_envs, a.trials, types, a.seed, a.max_seconds, a.mode, a.refill_every,
-      a.graph_mode, a.lanes)
+      a.graph_mode, a.lanes, a.rounds)
 
 
 if __name__ == "__main__":

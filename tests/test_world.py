@@ -185,7 +185,8 @@ def test_graph_modes_map_to_warp():
   from vimajax.world import GRAPH_MODES, _graph_mode
   assert _graph_mode("auto") is None
   assert [_graph_mode(g) for g in GRAPH_MODES[1:]] == [
-      wp.JaxCallableGraphMode.WARP, wp.JaxCallableGraphMode.JAX, wp.JaxCallableGraphMode.NONE]
+      wp.JaxCallableGraphMode.WARP, wp.JaxCallableGraphMode.JAX, wp.JaxCallableGraphMode.NONE,
+      wp.JaxCallableGraphMode.WARP_STAGED, wp.JaxCallableGraphMode.WARP_STAGED_EX]
 
 
 def test_graph_mode_from_environment(monkeypatch):

@@ -15,6 +15,11 @@ resetting all N slots every step would cost about as much as the physics; the la
 ~lanes / (N * refill_every) of that. An ended slot waits at most `refill_every` steps (standing
 still) or, when more than `lanes` slots end at once, until the next refill. Trial outcomes do not
 depend on either setting: each trial starts from its own reset, as in `batch_run`.
+
+`rounds=True` drops the `lax.cond`: the loop body is `refill_every` ticks then one refill, always
+(with `lanes` = N every Warp call then has the world's full batch). That is the form to use when
+the cond-guarded refill is slow on a backend (the stream stalled on MJX-Warp on an H100, cause
+unconfirmed); it costs one reset pass per `refill_every` steps even when no slot ended.
 """
 from __future__ import annotations
 
@@ -76,11 +81,11 @@ def _check(world, layouts, actions, kind, num_envs, refill_every, lanes):
 @full_precision
 def stream_run(world, layouts, actions: dict, kind: str = "pick_place",
                cfg: PrimitiveConfig = PrimitiveConfig(), num_envs: int | None = None,
-               refill_every: int = 8, lanes: int | None = None):
+               refill_every: int = 8, lanes: int | None = None, rounds: bool = False):
   """Runs T primitives (one per trial) through N env slots (jittable; works on MJX-JAX and
   MJX-Warp). layouts: Layout [T, ...]; actions: dict of [T, ...] (as `batch_run`); N =
   `num_envs`, by default (and on MJX-Warp necessarily) `world.config.num_envs`; T >= N.
-  `refill_every` / `lanes` (default `default_lanes`): see the module docstring.
+  `refill_every` / `lanes` (default `default_lanes`) / `rounds`: see the module docstring.
 
   Returns ((pos [T, S, 3], quat [T, S, 4] wxyz): each trial's final object poses
   (`world.object_poses`), PrimitiveInfo [T]), equal to running the trials with `batch_run`. A
@@ -131,10 +136,15 @@ def stream_run(world, layouts, actions: dict, kind: str = "pick_place",
     tid = tid.at[idx].set(jnp.where(take, new_t, -1), mode="drop")
     return states, plans, ctrls, tid, nxt + jnp.sum(take, dtype=jnp.int32), it, out
 
-  def body(c):
+  def step(c):
     states, plans, ctrls, tid, nxt, it, out = c
     states, ctrls = tick(plans, states, ctrls, batch_contacts(world, states))
-    it = it + 1
+    return states, plans, ctrls, tid, nxt, it + 1, out
+
+  def body(c):
+    if rounds:
+      return refill(jax.lax.fori_loop(0, refill_every, lambda _, x: step(x), c))
+    states, plans, ctrls, tid, nxt, it, out = step(c)
     ended = (tid >= 0) & ~_live(cfg, ctrls)
     busy = jnp.any((tid >= 0) & _live(cfg, ctrls))
     due = jnp.any(ended) & ((it % refill_every == 0) | ~busy)

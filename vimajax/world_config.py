@@ -28,11 +28,13 @@ class WorldConfig:
   # warp only: who captures CUDA graphs of the Warp kernels (GRAPH_MODES). "auto": the environment
   # variable VIMAJAX_GRAPH_MODE if set, else MJX's default (Warp on a GPU: one graph per distinct
   # set of buffer addresses; JAX on the CPU). "none" launches the kernels one by one; "jax" lets
-  # XLA capture them in its own command buffers.
+  # XLA capture them in its own command buffers; "warp_staged" / "warp_staged_ex" capture one
+  # Warp graph over staging buffers, with the copies in / out inside it or outside it (no new
+  # capture when XLA hands the call other buffer addresses).
   graph_mode: str = "auto"
 
 
-GRAPH_MODES = ("auto", "warp", "jax", "none")
+GRAPH_MODES = ("auto", "warp", "jax", "none", "warp_staged", "warp_staged_ex")
 
 
 def _graph_mode(name: str):
