@@ -260,8 +260,8 @@ def main():
                       "= --num-envs resets them all as one world-sized batch)")
   p.add_argument("--rounds", action="store_true",
                  help="stream: refill after every --refill-every ticks, without a cond")
-  p.add_argument("--graph-mode", default="auto", choices=GRAPH_MODES, help="MJX-Warp CUDA graph capture: " +
-                 "|".join(GRAPH_MODES))
+  p.add_argument("--graph-mode", default="auto", choices=GRAPH_MODES,
+                 help="MJX-Warp CUDA graph capture (WorldConfig.graph_mode)")
   a = p.parse_args()
   types = [t.strip() for t in a.types.split(",") if t.strip()] or default_types()
   run(a.backend, a.num_envs, a.trials, types, a.seed, a.max_seconds, a.mode, a.refill_every,

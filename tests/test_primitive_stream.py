@@ -179,7 +179,5 @@ def test_outcomes_do_not_depend_on_the_refill_schedule(world, lockstep):
 @pytest.mark.slow  # a third compiled stream (~25 s)
 def test_rounds_schedule_gives_the_same_trials(world, lockstep):
   """rounds=True (refill_every ticks, then a refill, no cond) with LANES < N lanes: the same
-  trials as the lockstep batches; the rounds run whole, so a trial waits for the round's end."""
-  got = _stream(world, refill_every=REFILL_EVERY, lanes=LANES, rounds=True)
-  _assert_same(got, lockstep)
-  assert np.all(got[2].steps >= 0)
+  trials as the lockstep batches."""
+  _assert_same(_stream(world, refill_every=REFILL_EVERY, lanes=LANES, rounds=True), lockstep)

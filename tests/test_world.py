@@ -180,6 +180,17 @@ def test_bad_impl_raises():
     World(WorldConfig(impl="warp", graph_mode="cuda"))
 
 
+def test_cuda_graph_modes_need_a_gpu(monkeypatch):
+  from vimajax.world import _graph_mode
+  for mode in ("warp", "warp_staged", "warp_staged_ex"):
+    with pytest.raises(WorldError, match="valid on the CPU: auto, jax, none"):
+      _graph_mode(mode, "cpu")
+  monkeypatch.setenv("VIMAJAX_GRAPH_MODE", "warp_staged_ex")  # through auto too
+  with pytest.raises(WorldError, match="need a GPU"):
+    _graph_mode("auto", "cpu")
+  assert _graph_mode("warp_staged_ex", "gpu") is not None
+
+
 def test_graph_modes_map_to_warp():
   import warp as wp
   from vimajax.world import GRAPH_MODES, _graph_mode

@@ -72,7 +72,8 @@ class World(WorldFields):
       self.mx = mjx.put_model(self.m, impl="jax")
       self._d0 = mjx.make_data(self.mx)
     else:
-      self.mx = mjx.put_model(self.m, impl="warp", graph_mode=_graph_mode(config.graph_mode))
+      self.mx = mjx.put_model(self.m, impl="warp", graph_mode=_graph_mode(
+          config.graph_mode, jax.default_backend()))
       self._d0 = mjx.make_data(self.m, impl="warp",
                                naconmax=config.naconmax_per_env * config.num_envs,
                                njmax=config.njmax_per_env)

@@ -35,14 +35,19 @@ class WorldConfig:
 
 
 GRAPH_MODES = ("auto", "warp", "jax", "none", "warp_staged", "warp_staged_ex")
+CPU_GRAPH_MODES = ("auto", "jax", "none")  # Warp captures no graph of a CPU FFI call
 
 
-def _graph_mode(name: str):
-  """WorldConfig.graph_mode (checked by World) -> mjx's GraphMode (None: MJX's default)."""
+def _graph_mode(name: str, platform: str = "gpu"):
+  """WorldConfig.graph_mode (checked by World) -> mjx's GraphMode (None: MJX's default). On a CPU
+  `platform` only the modes Warp's CPU FFI calls take are valid (auto, jax, none)."""
   if name == "auto":
     name = os.environ.get("VIMAJAX_GRAPH_MODE", "auto")
     if name not in GRAPH_MODES:
       raise WorldError(f"unknown VIMAJAX_GRAPH_MODE {name!r}; valid: {', '.join(GRAPH_MODES)}")
+  if platform == "cpu" and name not in CPU_GRAPH_MODES:
+    raise WorldError(f"graph_mode {name!r} captures CUDA graphs, which need a GPU; valid on the "
+                     f"CPU: {', '.join(CPU_GRAPH_MODES)}")
   if name == "auto":
     return None
   import warp as wp
