@@ -22,6 +22,8 @@ import argparse
 import functools
 import time
 
+_T_IMPORT = time.perf_counter()  # the setup print counts from here (imports included)
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -139,6 +141,7 @@ def run(backend: str, num_envs: int, num_trials: int, types: list[str], seed: in
     raise ValueError(f"unknown object types {bad}; valid: {', '.join(default_types())}")
   t_begin = time.perf_counter()
   world = World(WorldConfig(impl=backend, num_envs=num_envs, graph_mode=graph_mode))
+  print(f"[primitives] setup: imports to World built {time.perf_counter() - _T_IMPORT:.1f} s")
   cfg = dict(trials=num_trials, seed=seed, max_steps=P.PrimitiveConfig().max_steps, mode=mode,
              graph_mode=graph_mode)
   row = lambda metric, value, unit, c: results.append(
@@ -168,9 +171,11 @@ def _lockstep(world, cfg, row, batch, names, types, num_envs, num_trials, t_begi
     for b in range(0, num_trials, num_envs):
       if time.perf_counter() - t_begin + last > max_seconds:
         break
+      t0 = time.perf_counter()
       lay, act, xy1, yaw1 = batch(t, b)
-      args = (world.batch_reset(lay), act)
+      args = jax.block_until_ready((world.batch_reset(lay), act))
       if compiled is None:
+        print(f"[primitives] setup: first trials + batch_reset {time.perf_counter() - t0:.1f} s")
         t0 = time.perf_counter()
         compiled = prim.lower(*args).compile()
         row("compile pick_place batch", time.perf_counter() - t0, "s", cfg)
@@ -199,6 +204,7 @@ def _lockstep(world, cfg, row, batch, names, types, num_envs, num_trials, t_begi
 def _stream(world, cfg, row, batch, names, types, num_envs, num_trials, t_begin, max_seconds,
             refill_every, lanes=None, rounds=False):
   from vimajax import primitive_stream as PS
+  t_sample = time.perf_counter()
   cat = lambda parts: jax.tree.map(lambda *x: jnp.concatenate(x), *parts)
   per_type = [cat([batch(names[n], b) for b in range(0, num_trials, num_envs)]) for n in types]
   per_type = [jax.tree.map(lambda x: x[:num_trials], p) for p in per_type]
@@ -215,6 +221,7 @@ def _stream(world, cfg, row, batch, names, types, num_envs, num_trials, t_begin,
     cfg["rounds"] = True
   prim = jax.jit(lambda la, a: PS.stream_run(world, la, a, "pick_place", refill_every=refill_every,
                                              lanes=lanes, rounds=rounds))
+  print(f"[primitives] setup: trials sampled {time.perf_counter() - t_sample:.1f} s")
   t0 = time.perf_counter()
   compiled = prim.lower(lay, act).compile()
   row("compile pick_place stream", time.perf_counter() - t0, "s", cfg)
