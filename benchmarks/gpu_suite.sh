@@ -36,10 +36,10 @@ stage_worldjax() { python3 -m benchmarks.world --backend jax --num-envs "${WORLD
 # After primprobe, PRIM_MODE, PRIM_GRAPH, PRIM_LANES and PRIM_ROUNDS default to its pick
 # (/tmp/prim_choice: "<graph> <mode> <lanes> <rounds 0|1>").
 stage_prim() {
-  read -r pick_graph pick_mode pick_lanes pick_rounds < <(cat /tmp/prim_choice 2>/dev/null || echo "auto stream auto 0")
+  read -r pick_graph pick_mode pick_lanes pick_rounds < <(cat /tmp/prim_choice 2>/dev/null || echo "auto lockstep auto 0")  # the stream stalled on the H100 (session 16)
   local lanes=${PRIM_LANES:-${pick_lanes:-auto}} rounds=${PRIM_ROUNDS:-${pick_rounds:-0}}
   python3 -m benchmarks.primitives --backend warp --num-envs "${PRIM_ENVS:-4096}" \
-    --trials "${PRIM_TRIALS:-1000}" --max-seconds "${PRIM_SECONDS:-150}" \
+    --trials "${PRIM_TRIALS:-1000}" --max-seconds "${PRIM_SECONDS:-200}" \
     --mode "${PRIM_MODE:-$pick_mode}" --graph-mode "${PRIM_GRAPH:-$pick_graph}" \
     $([ "$lanes" != auto ] && echo --lanes "$lanes") $([ "$rounds" = 1 ] && echo --rounds)
 }
@@ -87,7 +87,7 @@ stage_train() {
 
 stage_gen() {
   python3 -m benchmarks.gen --num-envs "${GEN_ENVS:-512,4096,16384}" $(qopt "${GEN_QUEUE:-}") \
-    --max-seconds "${GEN_SECONDS:-240}" ${GEN_ARGS:-} \
+    --max-seconds "${GEN_SECONDS:-420}" ${GEN_ARGS:-} \
     --json "$ART/gen${GEN_TAG:-}.json"
 }
 stage_oracles() {
@@ -114,7 +114,10 @@ qopt() {
 }
 export -f qopt
 
-declare -A LIMIT=([env]=60 [world]=240 [worldjax]=150 [prim]=200 [primprobe]=320 [model]=150 [train]=180 [gen]=280 [oracles]=300 [eval]=450 [rollq]=300)
+# Session 16 (fresh H100/H200): a stage spends ~100 s before its first compile (imports, World,
+# first sampling and reset; prim prints it as "setup:"); gen's budget counts that and its 120-150 s
+# compile, and its warm-up at 4096 x queue 4 is one call of 16,384 episodes, so 170 s ran past 250.
+declare -A LIMIT=([env]=60 [world]=240 [worldjax]=150 [prim]=260 [primprobe]=320 [model]=150 [train]=180 [gen]=480 [oracles]=300 [eval]=450 [rollq]=300)
 
 pack() {
   cp benchmarks/results.csv "$OUT/results.csv" 2>/dev/null
