@@ -82,7 +82,7 @@ stage_model() {
 }
 stage_train() {
   python3 -m benchmarks.train --sizes "${TRAIN_SIZES:-2M,20M,200M}" --batch 128 --max-seconds "${TRAIN_SECONDS:-150}" \
-    ${TRAIN_DROPOUT:+--dropout "$TRAIN_DROPOUT"}
+    ${TRAIN_DROPOUT:+--dropout "$TRAIN_DROPOUT"} ${TRAIN_ATTENTION:+--attention "$TRAIN_ATTENTION"}
 }
 
 stage_gen() {

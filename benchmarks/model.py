@@ -119,10 +119,13 @@ def _sub_jaxprs(params):
 
 def _jaxpr_total(jaxpr, count) -> int:
   """Sum of count(eqn) over a jaxpr, nested calls included (scan bodies times their length; a
-  while loop's body counted once; cond: the largest branch)."""
+  while loop's body counted once; cond: the largest branch; a Pallas kernel is one eqn, its
+  body runs once per grid cell and is not walked)."""
   total = 0
   for eqn in jaxpr.eqns:
-    if eqn.primitive.name == "cond":
+    if eqn.primitive.name == "pallas_call":
+      total += count(eqn)
+    elif eqn.primitive.name == "cond":
       total += max(_jaxpr_total(b.jaxpr, count) for b in eqn.params["branches"])
     else:
       mult = eqn.params.get("length", 1) if eqn.primitive.name == "scan" else 1
@@ -130,8 +133,21 @@ def _jaxpr_total(jaxpr, count) -> int:
   return total
 
 
+def _pallas_flops(eqn) -> int:
+  """A Pallas kernel's matmul FLOPs: its declared `cost_estimate` (models.flash_attention gives
+  the model FLOPs of the attention products, as the explicit einsums would count them, without
+  the backward's recomputation). A kernel without one is an error, not a silent zero."""
+  est = eqn.params.get("cost_estimate")
+  if est is None:
+    raise ValueError(f"pallas_call {eqn.params.get('name')!r} has no cost_estimate: its matmul "
+                     "FLOPs cannot be counted")
+  return int(est.flops)
+
+
 def _eqn_matmul_flops(eqn) -> int:
   name = eqn.primitive.name
+  if name == "pallas_call":
+    return _pallas_flops(eqn)
   if name == "dot_general":
     return _dot_flops(eqn)
   return _conv_flops(eqn) if name == "conv_general_dilated" else 0
@@ -139,7 +155,8 @@ def _eqn_matmul_flops(eqn) -> int:
 
 def jaxpr_matmul_flops(jaxpr) -> int:
   """2*M*N*K over every dot_general / conv_general_dilated of a jaxpr, nested calls included
-  (scan bodies times their length; a while loop's body counted once; cond: the largest branch)."""
+  (scan bodies times their length; a while loop's body counted once; cond: the largest branch),
+  plus each Pallas kernel's declared FLOPs (`_pallas_flops`)."""
   return _jaxpr_total(jaxpr, _eqn_matmul_flops)
 
 
@@ -152,7 +169,7 @@ def matmul_flops_by_module(jaxpr, depth: int = 3) -> dict:
   def walk(jx, mult):
     for eqn in jx.eqns:
       name = eqn.primitive.name
-      if name in ("dot_general", "conv_general_dilated"):
+      if name in ("dot_general", "conv_general_dilated", "pallas_call"):  # kernels: not walked
         stack = str(eqn.source_info.name_stack)
         path = re.sub(r"\w+\(", "", stack).replace(")", "")
         key = "/".join([p for p in path.split("/") if p][:depth])
@@ -454,8 +471,9 @@ def main(argv=None) -> int:
                   help="after each variant's timing, profile --profile-steps steps into "
                   "DIR/<size>-<variant> (jax.profiler, Perfetto trace) and print the top kernels")
   ap.add_argument("--attention", default="softmax",
-                  help="controller attention: softmax | xla | cudnn (the fused two have no "
-                  "attention-weight dropout, so they need --dropout off)")
+                  help="controller attention: softmax | xla | cudnn | flash (xla and cudnn have "
+                  "no attention-weight dropout, so they need --dropout off; flash draws it "
+                  "in its Pallas kernel)")
   ap.add_argument("--profile-steps", type=int, default=2)
   ap.add_argument("--warmup", type=int, default=2)
   ap.add_argument("--iters", type=int, default=20, help="timed steps at most")
@@ -475,7 +493,7 @@ def main(argv=None) -> int:
     check_attention(args.attention)
   except ValueError as e:
     ap.error(str(e))
-  if args.attention != "softmax" and set(variants) != {"off"}:
+  if args.attention in ("xla", "cudnn") and set(variants) != {"off"}:
     ap.error(f"--attention {args.attention} has no attention-weight dropout: use --dropout off "
              f"(got {args.dropout})")
   cpu_safe_dispatch()

@@ -55,7 +55,8 @@ def make_config(size: str, args):
   from train.configs import base
   values = {"batch_size": args.batch, "t_buckets": (args.t_pad,), "dataset": args.dataset,
             "progress": False, "num_workers": args.workers, "bucket_window": 1,
-            "lm.random_init": not args.pretrained_lm, "lm.path": args.lm_path}
+            "lm.random_init": not args.pretrained_lm, "lm.path": args.lm_path,
+            "model.attention": args.attention}
   if args.tiny:
     values |= {"lm.tiny": True, "lm.random_init": False, "model.vit_width": 32,
                "model.vit_layers": 1, "model.vit_heads": 2, "model.vit_output_dim": 32,
@@ -166,7 +167,8 @@ def bench_size(size, args, root, budget_s, log=print) -> dict:
   n_all = sum(x.size for _, x in leaves)
   tokens = args.batch * args.t_pad * (2 * cfg.obs_slots + 1)
   conf = {"model": "vima", "size": size, "batch": args.batch, "t_pad": args.t_pad,
-          "dtype": mc.dtype, "devices": jax.device_count(), "tiny": args.tiny,
+          "dtype": mc.dtype, "attention": mc.attention, "devices": jax.device_count(),
+          "tiny": args.tiny,
           "trainable_params": n_train, "frozen_params": n_frozen, "lm": cfg.lm.name,
           "lm_weights": ("tiny-random" if cfg.lm.tiny else
                          "random-init" if cfg.lm.random_init else "pretrained"),
@@ -219,14 +221,21 @@ def main(argv=None) -> int:
   p.add_argument("--dropout", default="threefry",
                  help=f"comma-separated dropout variants of {list(DROPOUT_VARIANTS)} (threefry / "
                  "rbg / unsafe_rbg: config.prng_impl; off: no dropout), timed in this order")
+  p.add_argument("--attention", default="softmax",
+                 help="controller attention (models.controller.ATTENTION): softmax | flash | xla "
+                 "| cudnn (xla and cudnn have no attention-weight dropout: --dropout off)")
   p.add_argument("--results", default=RESULTS, help="CSV the rows are appended to")
   p.add_argument("--max-seconds", type=float, default=150.0,
                  help="budget for all sizes, compile included")
   a = p.parse_args(argv)
   try:
     a.variants = parse_dropout(a.dropout)
+    from models.controller import check_attention
+    check_attention(a.attention)
   except ValueError as e:
     p.error(str(e))
+  if a.attention in ("xla", "cudnn") and set(a.variants) != {"off"}:
+    p.error(f"--attention {a.attention} has no attention-weight dropout: use --dropout off")
   if a.tiny and a.batch == 128:
     a.batch = 8
   cpu_safe_dispatch()

@@ -20,7 +20,12 @@ Attention (`attention`, every module's last field): "softmax" (default) is `atte
 einsum + float32 softmax; "xla" / "cudnn" call `jax.nn.dot_product_attention` with the same bias
 (implementation None: XLA's own on any backend; "cudnn": cuDNN's fused kernel, GPU only, bf16/f16,
 the bias in that dtype). The fused call has no dropout on the attention weights, so SABlock's
-`attn_drop` must be off for it: deterministic calls or dropout 0 (ValueError otherwise).
+`attn_drop` must be off for it: deterministic calls or dropout 0 (ValueError otherwise). "flash"
+is `models.flash_attention`: a Pallas (Triton) flash attention that builds the same mask in-kernel
+and draws the attention-weight dropout there from a counter hash (the same rate, another random
+stream than nn.Dropout's), so the scores are never materialised; interpreted off the GPU.
+Modules pass an `AttnMask` (slot indices, key mask, causal) and the bias is built from it where
+an implementation needs one.
 
 KV cache (incremental decoding, §8 [D]): `init_cache` precomputes the prompt K/V of every layer
 and allocates `S` history slots; `decode` appends new tokens at `cache["index"]`.
@@ -29,6 +34,8 @@ Cache pytree: {"prompt_k"/"prompt_v": [N_L, B, L_p, h, d], "prompt_mask": [B, L_
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 from flax import linen as nn
@@ -36,7 +43,7 @@ from flax import linen as nn
 NEG_MASKED = -1e30
 NEG_FUTURE = float(jnp.finfo(jnp.float32).min)
 _init = nn.initializers.normal(0.02)
-ATTENTION = ("softmax", "xla", "cudnn")
+ATTENTION = ("softmax", "xla", "cudnn", "flash")
 
 
 def check_attention(attention: str) -> str:
@@ -65,6 +72,17 @@ def attention_bias(q_idx, k_idx, key_mask, causal: bool):
   return bias.astype(jnp.float32)
 
 
+class AttnMask(NamedTuple):
+  """What `attention_bias` is built from: query/key slot indices [Lq], [Lk], key mask [B, Lk]."""
+  q_idx: jnp.ndarray
+  k_idx: jnp.ndarray
+  key_mask: jnp.ndarray
+  causal: bool
+
+  def bias(self):
+    return attention_bias(self.q_idx, self.k_idx, self.key_mask, self.causal)
+
+
 def fused_attend(q, k, v, bias, attention: str):
   """`attend` without dropout through jax.nn.dot_product_attention ("xla" or "cudnn"). Same
   float32 scores + bias and softmax, probabilities cast to v's dtype; cuDNN takes the bias in the
@@ -76,8 +94,16 @@ def fused_attend(q, k, v, bias, attention: str):
   return out.reshape(*out.shape[:2], -1)
 
 
-def attend(q, k, v, bias, dropout=None, deterministic=True, attention="softmax"):
-  """q [B, Lq, h, d], k/v [B, Lk, h, d], bias [B, 1, Lq, Lk] -> [B, Lq, h*d]."""
+def attend(q, k, v, mask: AttnMask, dropout=None, deterministic=True, attention="softmax",
+           rng=None):
+  """q [B, Lq, h, d], k/v [B, Lk, h, d], mask: AttnMask -> [B, Lq, h*d]. `rng`: the dropout key
+  of "flash" (needed when dropout is on)."""
+  if attention == "flash":
+    from models.flash_attention import flash_attend
+    rate = 0.0 if dropout is None or deterministic else float(dropout.rate)
+    return flash_attend(q, k, v, mask.q_idx, mask.k_idx, mask.key_mask, mask.causal,
+                        dropout_rate=rate, rng=rng, deterministic=deterministic or rate == 0.0)
+  bias = mask.bias()
   if attention != "softmax":
     if dropout is not None and dropout.rate > 0 and not deterministic:
       raise ValueError(f"attention={attention!r} has no attention-weight dropout: use "
@@ -117,9 +143,9 @@ class XAttention(nn.Module):
     shape = (*prompt.shape[:2], self.heads, self.embed_dim // self.heads)
     return k.reshape(shape), v.reshape(shape)
 
-  def __call__(self, x, k, v, prompt_bias):
+  def __call__(self, x, k, v, prompt_att: AttnMask):
     q = self.query(self.layernorm(x)).reshape(*x.shape[:2], self.heads, -1)
-    a = self.attention_out(attend(q, k, v, prompt_bias, attention=self.attention)) + x
+    a = self.attention_out(attend(q, k, v, prompt_att, attention=self.attention)) + x
     return a + self.linear2(nn.gelu(self.linear1(self.ln(a)), approximate=False) *
                             self.gated_layer(a))
 
@@ -149,16 +175,18 @@ class SABlock(nn.Module):
     shape = (*x.shape[:2], self.heads, self.embed_dim // self.heads)
     return q.reshape(shape), k.reshape(shape), v.reshape(shape)
 
-  def finish(self, x, q, k, v, bias, deterministic):
-    a = self.resid_drop(self.c_proj(attend(q, k, v, bias, self.attn_drop, deterministic,
-                                           self.attention)), deterministic=deterministic)
+  def finish(self, x, q, k, v, mask: AttnMask, deterministic):
+    flash_drop = self.attention == "flash" and not deterministic and self.dropout > 0
+    rng = self.make_rng("dropout") if flash_drop else None
+    a = self.resid_drop(self.c_proj(attend(q, k, v, mask, self.attn_drop, deterministic,
+                                           self.attention, rng)), deterministic=deterministic)
     n = self.ln_1(x + a)
     f = self.mlp_proj(nn.gelu(self.c_fc(n), approximate=False) * self.gated_layer(n))
     return self.ln_2(n + self.mlp_drop(f, deterministic=deterministic))
 
-  def __call__(self, x, bias, deterministic=True):
+  def __call__(self, x, mask: AttnMask, deterministic=True):
     q, k, v = self.qkv(x)
-    return self.finish(x, q, k, v, bias, deterministic)
+    return self.finish(x, q, k, v, mask, deterministic)
 
 
 class XAttnGPT(nn.Module):
@@ -198,12 +226,12 @@ class XAttnGPT(nn.Module):
     """x [B, L, E], mask/pos [B, L], prompt (with positions) [B, L_p, E] -> [B, L, E]."""
     length = x.shape[1]
     idx = jnp.arange(length)
-    self_bias = attention_bias(idx, idx, mask, causal=True)
-    p_bias = attention_bias(idx, jnp.arange(prompt.shape[1]), prompt_mask, causal=False)
+    self_att = AttnMask(idx, idx, mask, True)
+    prompt_att = AttnMask(idx, jnp.arange(prompt.shape[1]), prompt_mask, False)
     x = self._embed(x, pos, deterministic)
     for xa, blk in zip(self.xattns, self.h):
       k, v = xa.kv(prompt)
-      x = blk(xa(x, k, v, p_bias), self_bias, deterministic)
+      x = blk(xa(x, k, v, prompt_att), self_att, deterministic)
     return x
 
   def init_cache(self, prompt, prompt_mask, max_len: int):
@@ -222,19 +250,19 @@ class XAttnGPT(nn.Module):
     max_len = cache["k"].shape[2]
     q_idx = start + jnp.arange(n_new)
     key_mask = jax.lax.dynamic_update_slice(cache["mask"], mask, (0, start))
-    self_bias = attention_bias(q_idx, jnp.arange(max_len), key_mask, causal=True)
-    p_bias = attention_bias(q_idx, jnp.arange(cache["prompt_k"].shape[2]),
-                            cache["prompt_mask"], causal=False)
+    self_att = AttnMask(q_idx, jnp.arange(max_len), key_mask, True)
+    prompt_att = AttnMask(q_idx, jnp.arange(cache["prompt_k"].shape[2]), cache["prompt_mask"],
+                          False)
     x = self._embed(x, pos, True)
     new_k, new_v = [], []
     for i, (xa, blk) in enumerate(zip(self.xattns, self.h)):
-      y = xa(x, cache["prompt_k"][i], cache["prompt_v"][i], p_bias)
+      y = xa(x, cache["prompt_k"][i], cache["prompt_v"][i], prompt_att)
       q, k, v = blk.qkv(y)
       k_all = jax.lax.dynamic_update_slice(cache["k"][i], k.astype(cache["k"].dtype),
                                            (0, start, 0, 0))
       v_all = jax.lax.dynamic_update_slice(cache["v"][i], v.astype(cache["v"].dtype),
                                            (0, start, 0, 0))
-      x = blk.finish(y, q, k_all, v_all, self_bias, True)
+      x = blk.finish(y, q, k_all, v_all, self_att, True)
       new_k.append(k_all)
       new_v.append(v_all)
     cache = dict(cache, k=jnp.stack(new_k), v=jnp.stack(new_v), mask=key_mask,
@@ -265,12 +293,12 @@ class GPTStack(nn.Module):
   def __call__(self, x, mask, pos, deterministic=True):
     length = x.shape[1]
     idx = jnp.arange(length)
-    bias = attention_bias(idx, idx, mask, causal=True)
+    att = AttnMask(idx, idx, mask, True)
     table = nn.Embed(self.n_positions, self.embed_dim, embedding_init=_init,
                      name="positions_embed").embedding
     x = x + onehot_take(table, pos)
     x = nn.Dropout(self.dropout)(x.astype(self.dtype), deterministic=deterministic)
     for i in range(self.n_layers):
       x = SABlock(self.embed_dim, self.heads, self.dropout, self.dtype, self.attention,
-                  name=f"h_{i}")(x, bias, deterministic)
+                  name=f"h_{i}")(x, att, deterministic)
     return x

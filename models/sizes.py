@@ -52,7 +52,8 @@ class ModelConfig:
   dropout: float = 0.1  # controller embedding / attention / MLP dropout
   dtype: str = "float32"  # compute dtype ("bfloat16" for training); params stay float32
   # controller attention: "softmax" (explicit, with attention dropout) | "xla" | "cudnn"
-  # (jax.nn.dot_product_attention, no attention-weight dropout: for deterministic runs)
+  # (jax.nn.dot_product_attention, no attention-weight dropout: for deterministic runs) |
+  # "flash" (models.flash_attention: Pallas kernel, attention dropout drawn in-kernel)
   attention: str = "softmax"
   # Crop ViT (VIMA object tokens) and frame ViT (baselines): CLIP-style, §3.5 / §10.2.
   vit_width: int = 768

@@ -162,10 +162,10 @@ def test_xla_attention_decode_and_gpt_stack_match_softmax():
 
 
 def test_attention_option_errors():
-  with pytest.raises(ValueError, match=r"'flash'.*\['softmax', 'xla', 'cudnn'\]"):
-    controller.XAttnGPT(16, 1, 2, 2, attention="flash")
-  with pytest.raises(ValueError, match="flash"):
-    controller.GPTStack(16, 1, 2, attention="flash")
+  with pytest.raises(ValueError, match=r"'ring'.*\['softmax', 'xla', 'cudnn', 'flash'\]"):
+    controller.XAttnGPT(16, 1, 2, 2, attention="ring")
+  with pytest.raises(ValueError, match="ring"):
+    controller.GPTStack(16, 1, 2, attention="ring")
   x, mask, pos, _, _ = _controller_inputs()
   mod = controller.GPTStack(16, 1, 2, dropout=0.1, attention="xla")
   p = mod.init(jax.random.key(0), x, mask, pos)
@@ -180,8 +180,8 @@ def test_model_config_attention_reaches_the_policy_and_cli_checks_it(tmp_path):
   """ModelConfig.attention: the whole tiny VIMA policy gives the same outputs with "xla" as with
   "softmax" (deterministic); unknown values and fused attention with dropout are errors."""
   from models import sizes
-  with pytest.raises(ValueError, match=r"'flash'.*\['softmax', 'xla', 'cudnn'\]"):
-    sizes.get_config("vima", "2M", attention="flash")
+  with pytest.raises(ValueError, match=r"'ring'.*\['softmax', 'xla', 'cudnn', 'flash'\]"):
+    sizes.get_config("vima", "2M", attention="ring")
   batch = bm.make_batch(2, 2, 2, 6, 1, 2, (64, 128), 1000)
   outs = {}
   for att in ("softmax", "xla"):
@@ -198,4 +198,4 @@ def test_model_config_attention_reaches_the_policy_and_cli_checks_it(tmp_path):
   with pytest.raises(SystemExit):
     bm.main(["--sizes", "2M", "--attention", "xla", "--dropout", "rbg"])
   with pytest.raises(SystemExit):
-    bm.main(["--sizes", "2M", "--attention", "flash"])
+    bm.main(["--sizes", "2M", "--attention", "ring"])
