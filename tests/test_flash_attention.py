@@ -1,0 +1,221 @@
+"""models.flash_attention against models.controller.attend (interpreted Pallas kernels on the CPU),
+and its Triton lowering at the VIMA-200M shapes (lowered for CUDA on the CPU, not run)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from models import controller
+from models.flash_attention import dropout_keep_mask, dropout_seed, flash_attend, visit_bounds
+
+B, H, D = 2, 2, 32
+F32_TOL = 1e-5
+BF16_TOL = 3e-2
+
+
+def reference(q, k, v, q_idx, k_idx, key_mask, causal, dropout=None, deterministic=True):
+  """`attend` with the bias of (q_idx, k_idx, key_mask, causal), whichever mask type it takes."""
+  if hasattr(controller, "AttnMask"):
+    mask = controller.AttnMask(q_idx, k_idx, key_mask, causal)
+  else:
+    mask = controller.attention_bias(q_idx, k_idx, key_mask, causal)
+  return controller.attend(q, k, v, mask, dropout, deterministic)
+
+
+class KeepDropout:
+  """An nn.Dropout stand-in for `attend` that applies a given keep mask [B, h, Lq, Lk]."""
+
+  def __init__(self, keep, rate):
+    self.keep, self.rate = keep, rate
+
+  def __call__(self, p, deterministic):
+    return jnp.where(self.keep, p / (1.0 - self.rate), 0.0)
+
+
+def inputs(lq, lk, dtype=jnp.float32, seed=0):
+  """q, k, v and a key mask with batch 0's first 3 keys masked (its first queries' whole past)."""
+  kq, kk, kv, km = jax.random.split(jax.random.PRNGKey(seed), 4)
+  q = jax.random.normal(kq, (B, lq, H, D), jnp.float32).astype(dtype)
+  k = jax.random.normal(kk, (B, lk, H, D), jnp.float32).astype(dtype)
+  v = jax.random.normal(kv, (B, lk, H, D), jnp.float32).astype(dtype)
+  mask = jax.random.bernoulli(km, 0.7, (B, lk)).at[0, :3].set(False).at[1, -1].set(True)
+  return q, k, v, mask
+
+
+def grads(fn, q, k, v):
+  """d/d(q, k, v) of sum(fn(q, k, v) * w) for a fixed random w."""
+  out = fn(q, k, v)
+  w = jax.random.normal(jax.random.PRNGKey(7), out.shape, jnp.float32)
+  return jax.grad(lambda *a: (fn(*a).astype(jnp.float32) * w).sum(), (0, 1, 2))(q, k, v)
+
+
+def assert_close(a, b, tol):
+  np.testing.assert_allclose(np.asarray(a, np.float32), np.asarray(b, np.float32), atol=tol,
+                             rtol=tol)
+
+
+@pytest.mark.parametrize("length,causal,blocks", [
+    (37, True, (16, 16)), pytest.param(64, True, (32, 16), marks=pytest.mark.slow),
+    (130, True, (64, 64)), (130, False, (64, 32))])
+def test_forward_and_grads_match_attend(length, causal, blocks):
+  q, k, v, mask = inputs(length, length)
+  idx = jnp.arange(length)
+  flash = jax.jit(lambda q, k, v: flash_attend(q, k, v, idx, idx, mask, causal, block_q=blocks[0],
+                                               block_k=blocks[1]))
+  ref = jax.jit(lambda q, k, v: reference(q, k, v, idx, idx, mask, causal))
+  out = flash(q, k, v)
+  assert out.shape == (B, length, H * D) and out.dtype == v.dtype
+  assert_close(out, ref(q, k, v), F32_TOL)
+  for g, g_ref in zip(grads(flash, q, k, v), grads(ref, q, k, v)):
+    assert_close(g, g_ref, 2 * F32_TOL)
+
+
+def test_whole_past_masked_falls_back_onto_masked_past():
+  """Batch 0's queries 0..2 see only masked keys: uniform over their past, never the future."""
+  q, k, v, mask = inputs(37, 37)
+  idx = jnp.arange(37)
+  out = flash_attend(q, k, v, idx, idx, mask, True, block_q=16, block_k=16)
+  for i in range(3):
+    past_mean = v[0, :i + 1].astype(jnp.float32).mean(axis=0).reshape(-1)
+    assert_close(out[0, i], past_mean, F32_TOL)
+
+
+def test_cross_attention_and_decode_indices():
+  """Lq != Lk, non-causal (prompt) and causal with offset query slots (KV-cache decode)."""
+  q, k, v, mask = inputs(21, 50)
+  q_idx, k_idx = jnp.arange(21), jnp.arange(50)
+  for qi, causal in ((q_idx, False), (q_idx + 20, True)):
+    flash = jax.jit(lambda q, k, v: flash_attend(q, k, v, qi, k_idx, mask, causal, block_q=16,
+                                                 block_k=16))
+    ref = jax.jit(lambda q, k, v: reference(q, k, v, qi, k_idx, mask, causal))
+    assert_close(flash(q, k, v), ref(q, k, v), F32_TOL)
+    for g, g_ref in zip(grads(flash, q, k, v), grads(ref, q, k, v)):
+      assert_close(g, g_ref, 2 * F32_TOL)
+
+
+def test_query_without_any_past_key_matches_attend():
+  """q_idx below every k_idx: `attend` spreads such a query over all keys (all float32.min);
+  padded keys must still get 0 and no key block may be skipped for it."""
+  q, k, v, mask = inputs(37, 37)
+  q_idx, k_idx = jnp.arange(37) - 5, jnp.arange(37)
+  flash = jax.jit(lambda q, k, v: flash_attend(q, k, v, q_idx, k_idx, mask, True, block_q=16,
+                                               block_k=16))
+  ref = jax.jit(lambda q, k, v: reference(q, k, v, q_idx, k_idx, mask, True))
+  assert_close(flash(q, k, v), ref(q, k, v), F32_TOL)
+  for g, g_ref in zip(grads(flash, q, k, v), grads(ref, q, k, v)):
+    assert_close(g, g_ref, 2 * F32_TOL)
+
+
+def max_err(a, b):
+  return float(jnp.abs(a.astype(jnp.float32) - b.astype(jnp.float32)).max())
+
+
+@pytest.mark.parametrize("causal", [True, pytest.param(False, marks=pytest.mark.slow)])
+def test_bf16_forward_and_grads(causal):
+  """Close to `attend` in bf16, and no further from the float32 result than `attend` in bf16 is
+  (x2, + one bf16 ulp at 1)."""
+  q, k, v, mask = inputs(130, 130, jnp.bfloat16)
+  idx = jnp.arange(130)
+  flash = jax.jit(lambda q, k, v: flash_attend(q, k, v, idx, idx, mask, causal))
+  ref = jax.jit(lambda q, k, v: reference(q, k, v, idx, idx, mask, causal))
+  ref32 = jax.jit(lambda *a: reference(*[x.astype(jnp.float32) for x in a], idx, idx, mask,
+                                       causal))
+  out, out_ref, out32 = flash(q, k, v), ref(q, k, v), ref32(q, k, v)
+  assert out.dtype == jnp.bfloat16
+  assert_close(out, out_ref, BF16_TOL)
+  assert max_err(out, out32) <= 2 * max_err(out_ref, out32) + 2 ** -8
+  for g, g_ref, g32 in zip(grads(flash, q, k, v), grads(ref, q, k, v), grads(ref32, q, k, v)):
+    assert g.dtype == jnp.bfloat16
+    assert_close(g, g_ref, 2 * BF16_TOL)
+    assert max_err(g, g32) <= 2 * max_err(g_ref, g32) + 2 ** -8
+
+
+@pytest.mark.parametrize("length,causal", [(37, True), (64, False)])
+def test_dropout_matches_explicit_mask(length, causal):
+  rate, rng = 0.1, jax.random.PRNGKey(3)
+  q, k, v, mask = inputs(length, length)
+  idx = jnp.arange(length)
+  keep = dropout_keep_mask(dropout_seed(rng), B, H, length, length, rate)
+  flash = jax.jit(lambda q, k, v: flash_attend(q, k, v, idx, idx, mask, causal, rate, rng, False,
+                                               block_q=16, block_k=32))
+  ref = jax.jit(lambda q, k, v: reference(q, k, v, idx, idx, mask, causal,
+                                          KeepDropout(keep, rate), False))
+  assert_close(flash(q, k, v), ref(q, k, v), F32_TOL)
+  for g, g_ref in zip(grads(flash, q, k, v), grads(ref, q, k, v)):
+    assert_close(g, g_ref, 2 * F32_TOL)
+
+
+def test_dropout_keep_fraction_and_streams():
+  rate = 0.1
+  keep = dropout_keep_mask(dropout_seed(jax.random.PRNGKey(0)), 4, 4, 256, 256, rate)
+  assert abs(float(keep.mean()) - (1 - rate)) < 0.01
+  per_stream = keep.reshape(16, -1).mean(axis=1)
+  assert np.all(np.abs(np.asarray(per_stream) - (1 - rate)) < 0.01)
+  flat = keep.reshape(16, -1)
+  assert not np.any(np.all(np.asarray(flat[1:] == flat[:1]), axis=1)), "streams repeat"
+  agree = 0.9 ** 2 + 0.1 ** 2  # neighbours of independent draws agree this often
+  assert abs(float((keep[..., 1:] == keep[..., :-1]).mean()) - agree) < 0.01
+  assert abs(float((keep[..., 1:, :] == keep[..., :-1, :]).mean()) - agree) < 0.01
+  other = dropout_keep_mask(dropout_seed(jax.random.PRNGKey(1)), 4, 4, 256, 256, rate)
+  assert 0.1 < float((keep != other).mean()) < 0.25  # independent masks differ in ~2 p (1 - p)
+
+
+def test_dropout_determinism_and_rng_dependence():
+  q, k, v, mask = inputs(37, 37)
+  idx = jnp.arange(37)
+  flash = jax.jit(lambda rng: flash_attend(q, k, v, idx, idx, mask, True, 0.1, rng, False,
+                                           block_q=16, block_k=16))
+  a, b = flash(jax.random.PRNGKey(0)), flash(jax.random.PRNGKey(0))
+  np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  assert not np.allclose(np.asarray(a), np.asarray(flash(jax.random.PRNGKey(1))))
+  no_drop = flash_attend(q, k, v, idx, idx, mask, True, 0.1, jax.random.PRNGKey(0), True,
+                         block_q=16, block_k=16)
+  assert_close(no_drop, reference(q, k, v, idx, idx, mask, True), F32_TOL)
+
+
+def test_visit_bounds_skip_future_blocks():
+  idx = jnp.arange(130)
+  n_visit, q_lo = visit_bounds(idx, idx, True, 64, 32, 3, 5)
+  np.testing.assert_array_equal(n_visit, [2, 4, 5])
+  np.testing.assert_array_equal(q_lo, [0, 0, 1, 1, 2])
+  n_visit, q_lo = visit_bounds(idx - 5, idx, True, 64, 32, 3, 5)  # rows 0..4 see no key
+  np.testing.assert_array_equal(n_visit, [5, 4, 4])
+  n_visit, q_lo = visit_bounds(idx, idx, False, 64, 32, 3, 5)
+  np.testing.assert_array_equal(n_visit, [5, 5, 5])
+  np.testing.assert_array_equal(q_lo, [0, 0, 0, 0, 0])
+
+
+def test_rejects_bad_settings():
+  q, k, v, mask = inputs(16, 16)
+  idx = jnp.arange(16)
+  with pytest.raises(ValueError, match="power of two"):
+    flash_attend(q, k, v, idx, idx, mask, True, block_q=24)
+  with pytest.raises(ValueError, match="rng"):
+    flash_attend(q, k, v, idx, idx, mask, True, 0.1, None, False)
+  with pytest.raises(ValueError, match="dtype"):
+    flash_attend(q.astype(jnp.bfloat16), k, v, idx, idx, mask, True)
+
+
+@pytest.mark.parametrize("lk,causal,rate", [(304, True, 0.1), (256, False, 0.0)])
+def test_triton_lowering_at_200m_shapes(lk, causal, rate):
+  """Forward and backward lower to Triton for CUDA (B=128, Lq=304, h=24, d=32, bf16)."""
+  batch, lq, heads, d = 128, 304, 24, 32
+  q = jax.ShapeDtypeStruct((batch, lq, heads, d), jnp.bfloat16)
+  kv = jax.ShapeDtypeStruct((batch, lk, heads, d), jnp.bfloat16)
+  key_mask = jax.ShapeDtypeStruct((batch, lk), jnp.bool_)
+  q_idx, k_idx = jnp.arange(lq), jnp.arange(lk)
+  rng = jax.random.PRNGKey(0)
+
+  def fn(q, k, v, key_mask):
+    return flash_attend(q, k, v, q_idx, k_idx, key_mask, causal, rate, rng, rate == 0.0,
+                        interpret=False)
+
+  def loss(q, k, v, key_mask):
+    return fn(q, k, v, key_mask).astype(jnp.float32).sum()
+
+  fwd = jax.jit(fn).trace(q, kv, kv, key_mask).lower(lowering_platforms=("cuda",)).as_text()
+  bwd = jax.jit(jax.grad(loss, (0, 1, 2))).trace(q, kv, kv, key_mask).lower(
+      lowering_platforms=("cuda",)).as_text()
+  assert fwd.count("flash_fwd") >= 1
+  for name in ("flash_fwd", "flash_bwd_dkv", "flash_bwd_dq"):
+    assert name in bwd
