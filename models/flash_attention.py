@@ -58,6 +58,8 @@ class FlashConfig(NamedTuple):
   interpret: bool
   num_warps: int
   num_stages: int
+  lq: int = 0      # real (unpadded) lengths: the kernels' declared FLOPs (`_cost`)
+  lk: int = 0
 
 
 def _fmix32(x):
@@ -235,12 +237,25 @@ def _dq_kernel(seed_ref, n_visit_ref, q_idx_ref, k_idx_ref, k_bias_ref, q_ref, k
   dq_ref[0] = (dq * jnp.float32(1.0 / math.sqrt(d))).astype(dq_ref.dtype)
 
 
+# Declared matmul FLOPs per kernel, in units of B * h * Lq * Lk * d (real lengths): the model
+# FLOPs of the products the explicit `attend` runs (forward QK^T and PV: 2 + 2; backward dP, dV,
+# dK in the dK/dV kernel: 6, dQ in the dQ kernel: 2), so benchmarks.model's MFU counts the same
+# FLOPs for "flash" as for "softmax"; the backward's recomputation of S is not model FLOPs.
+_FLOPS_PER_ELEMENT = {"flash_fwd": 4, "flash_bwd_dkv": 6, "flash_bwd_dq": 2}
+
+
+def _cost(cfg: FlashConfig, batch: int, name: str):
+  flops = _FLOPS_PER_ELEMENT[name] * batch * cfg.heads * cfg.lq * cfg.lk * cfg.head_dim
+  return pl.CostEstimate(flops=flops, transcendentals=batch * cfg.heads * cfg.lq * cfg.lk,
+                         bytes_accessed=0)
+
+
 def _call(kernel, cfg: FlashConfig, grid, in_specs, out_specs, out_shape, name):
   params = None if cfg.interpret else plgpu.CompilerParams(num_warps=cfg.num_warps,
                                                            num_stages=cfg.num_stages)
   return pl.pallas_call(kernel, out_shape=out_shape, grid=grid, in_specs=in_specs,
                         out_specs=out_specs, interpret=cfg.interpret, compiler_params=params,
-                        name=name)
+                        name=name, cost_estimate=_cost(cfg, grid[1], name))
 
 
 def _specs(cfg: FlashConfig, lq_pad: int, lk_pad: int, n_bounds: int):
@@ -375,7 +390,7 @@ def flash_attend(q, k, v, q_idx, k_idx, key_mask, causal: bool, dropout_rate: fl
   lq_pad, lk_pad = _round_up(lq, block_q), _round_up(lk, block_k)
   n_q, n_k = lq_pad // block_q, lk_pad // block_k
   cfg = FlashConfig(h, d, block_q, block_k, bool(causal), rate, bool(interpret), num_warps,
-                    num_stages)
+                    num_stages, lq, lk)
   seed = dropout_seed(rng) if rate > 0 else jnp.zeros((1,), jnp.uint32)
   n_visit, q_lo = visit_bounds(q_idx.astype(jnp.int32), k_idx.astype(jnp.int32), cfg.causal,
                                block_q, block_k, n_q, n_k)

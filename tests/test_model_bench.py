@@ -199,3 +199,51 @@ def test_model_config_attention_reaches_the_policy_and_cli_checks_it(tmp_path):
     bm.main(["--sizes", "2M", "--attention", "xla", "--dropout", "rbg"])
   with pytest.raises(SystemExit):
     bm.main(["--sizes", "2M", "--attention", "ring"])
+
+
+def test_flash_attention_matches_softmax_through_the_controller():
+  """attention="flash" (Pallas kernels, interpreted on the CPU): the same XAttnGPT outputs and
+  gradients as "softmax" without dropout, the same KV-cache decode and GPT stack, and the same
+  matmul FLOPs in benchmarks.model's count (the kernels declare the einsums' FLOPs)."""
+  x, mask, pos, prompt, pmask = _controller_inputs(e=32, length=19, lp=11)
+  mods = {a: controller.XAttnGPT(32, 2, 2, 2, attention=a) for a in ("softmax", "flash")}
+  params = mods["softmax"].init(jax.random.key(0), x, mask, pos, prompt, pmask)
+
+  def loss(p, x, attention):
+    out = mods[attention].apply(p, x, mask, pos, prompt, pmask)
+    return jnp.sum(jnp.sin(out)), out
+
+  grad = {a: jax.grad(loss, argnums=(0, 1), has_aux=True) for a in mods}
+  (g_ref, out_ref), (g_fl, out_fl) = (grad[a](params, x, a) for a in ("softmax", "flash"))
+  np.testing.assert_allclose(np.asarray(out_fl), np.asarray(out_ref), atol=2e-5, rtol=2e-5)
+  for a, b in zip(jax.tree.leaves(g_fl), jax.tree.leaves(g_ref)):
+    scale = float(np.abs(np.asarray(b)).max()) + 1e-6
+    np.testing.assert_allclose(np.asarray(a) / scale, np.asarray(b) / scale, atol=2e-5)
+  flops = {a: bm.matmul_flops(lambda p, x, a=a: grad[a](p, x, a)[0], params, x) for a in mods}
+  assert flops["flash"] == flops["softmax"] > 0
+
+  def decode(mod):
+    cache = mod.apply(params, prompt, pmask, 24, method=mod.init_cache)
+    out, _ = mod.apply(params, x[:, :5], mask[:, :5], pos[:, :5], cache, method=mod.decode)
+    return np.asarray(out)
+
+  np.testing.assert_allclose(decode(mods["flash"]), decode(mods["softmax"]), atol=2e-5)
+  g_ref, g_fl = (controller.GPTStack(32, 1, 2, attention=a) for a in ("softmax", "flash"))
+  p = g_ref.init(jax.random.key(1), x, mask, pos)
+  np.testing.assert_allclose(np.asarray(g_fl.apply(p, x, mask, pos)),
+                             np.asarray(g_ref.apply(p, x, mask, pos)), atol=2e-5)
+
+
+def test_flash_attention_dropout_runs_in_the_controller():
+  """With dropout on, "flash" draws the attention-weight dropout from the module's "dropout" rng:
+  finite, reproducible for one key, different for another, and different from no dropout."""
+  x, mask, pos, _, _ = _controller_inputs(e=32, length=19)
+  mod = controller.GPTStack(32, 1, 2, dropout=0.1, attention="flash")
+  p = mod.init(jax.random.key(0), x, mask, pos)
+  run = lambda seed: np.asarray(mod.apply(p, x, mask, pos, deterministic=False,
+                                          rngs={"dropout": jax.random.key(seed)}))
+  a, b, c = run(1), run(1), run(2)
+  assert np.isfinite(a).all()
+  np.testing.assert_array_equal(a, b)
+  assert np.abs(a - c).max() > 1e-3
+  assert np.abs(a - np.asarray(mod.apply(p, x, mask, pos))).max() > 1e-3
