@@ -69,6 +69,11 @@ stage_primprobe() {
   done
   python3 -m benchmarks.pick_graph_mode --since "$since" | tee /tmp/prim_choice
 }
+# The controller's attention alone: softmax vs the Pallas flash kernels under ATTN_CONFIGS
+# (<block_q>x<block_k>x<num_warps>, benchmarks.attention's default list if unset), 200M shapes.
+stage_attention() {
+  python3 -m benchmarks.attention ${ATTN_CONFIGS:+--configs "$ATTN_CONFIGS"} --iters "${ATTN_ITERS:-20}"
+}
 stage_model() {
   python3 -m benchmarks.model --sizes "${MODEL_SIZES:-20M,92M,200M}" --batch 128 --max-seconds "${MODEL_SECONDS:-120}" \
     ${MODEL_DROPOUT:+--dropout "$MODEL_DROPOUT"} ${MODEL_PROFILE:+--profile "$MODEL_PROFILE"} \
@@ -117,7 +122,7 @@ export -f qopt
 # Session 16 (fresh H100/H200): a stage spends ~100 s before its first compile (imports, World,
 # first sampling and reset; prim prints it as "setup:"); gen's budget counts that and its 120-150 s
 # compile, and its warm-up at 4096 x queue 4 is one call of 16,384 episodes, so 170 s ran past 250.
-declare -A LIMIT=([env]=60 [world]=240 [worldjax]=150 [prim]=260 [primprobe]=320 [model]=150 [train]=180 [gen]=480 [oracles]=300 [eval]=450 [rollq]=300)
+declare -A LIMIT=([env]=60 [world]=240 [worldjax]=150 [prim]=260 [primprobe]=320 [attention]=240 [model]=150 [train]=180 [gen]=480 [oracles]=300 [eval]=450 [rollq]=300)
 
 pack() {
   cp benchmarks/results.csv "$OUT/results.csv" 2>/dev/null
