@@ -37,14 +37,25 @@ tar -C "$work/site" -cf - . | xz -9e -T2 > "$work/site.tar.xz"
 rm -rf .whl-pL0 .whl-pL1 && mkdir .whl-pL0 .whl-pL1
 split -b 51800000 -d -a 1 "$work/site.tar.xz" "$work/site.tar.xz.part"
 mv "$work/site.tar.xz.part0" .whl-pL0/
+# the last (short) part rides with part 0, so that .whl-pL1 + cache/minilm + the tree stay under
+# a call's 64 MiB (session 16: 62 MiB of parts 1-2 and wheels + 2.9 MiB of tree did not fit)
+last=$(ls "$work"/site.tar.xz.part[1-9] | sort -V | tail -1)
+[ "$last" != "$work/site.tar.xz.part1" ] && mv "$last" .whl-pL0/
 mv "$work"/site.tar.xz.part[1-9] .whl-pL1/
 cp .whl/pyopengl-*.whl .whl/glfw-*.whl .whl-pL1/
 (cd "$work" && sha256sum site.tar.xz) > .whl-pL1/site.tar.xz.sha256
 cat > .whl-pL1/install-lean.sh <<'EOF'
-# On the GPU host, from the project root: joins /tmp/stash/site.tar.xz.part0 (carried in
-# .whl-pL0 by the call before) with the parts here, checks them and unpacks into /tmp/site.
+# On the GPU host, from the project root: joins the parts in /tmp/stash (carried in .whl-pL0 by
+# the call before: part 0 and the last) with the parts here, in part order, checks them and
+# unpacks into /tmp/site.
 set -e
-cat /tmp/stash/site.tar.xz.part0 $(ls .whl-pL1/site.tar.xz.part* | sort -V) > /tmp/site.tar.xz
+parts=()
+for i in 0 1 2 3 4 5 6 7 8 9; do
+  for d in /tmp/stash .whl-pL1; do
+    if [ -f "$d/site.tar.xz.part$i" ]; then parts+=("$d/site.tar.xz.part$i"); fi
+  done
+done
+cat "${parts[@]}" > /tmp/site.tar.xz
 (cd /tmp && sha256sum -c --quiet "$OLDPWD/.whl-pL1/site.tar.xz.sha256")
 mkdir -p /tmp/site
 python3 -c "import tarfile; tarfile.open('/tmp/site.tar.xz', 'r:xz').extractall('/tmp/site', filter='fully_trusted')"
