@@ -1,6 +1,7 @@
 """Controller attention alone: the explicit softmax `attend` against the Pallas flash kernels
 (models.flash_attention) under several block / warp settings, forward+backward, at the VIMA-200M
-shapes of benchmarks.model (batch 128, 304 history tokens, 256 prompt slots, 24 heads of 32).
+shapes of benchmarks.model (batch 128, 8 steps x 19 = 152 history tokens, 256 prompt slots, 24
+heads of 32).
 
     python -m benchmarks.attention                                   # GPU: both cases, all configs
     python -m benchmarks.attention --batch 2 --lq 40 --lk 24 --heads 2 --iters 1 \\
@@ -151,7 +152,7 @@ def main(argv=None) -> int:
   p = argparse.ArgumentParser(prog="python -m benchmarks.attention",
                               description=__doc__.split("\n")[0])
   p.add_argument("--batch", type=int, default=128)
-  p.add_argument("--lq", type=int, default=304, help="history tokens (queries; self keys)")
+  p.add_argument("--lq", type=int, default=152, help="history tokens (queries; self keys)")
   p.add_argument("--lk", type=int, default=256, help="prompt slots (cross-attention keys)")
   p.add_argument("--heads", type=int, default=24)
   p.add_argument("--dim", type=int, default=32, help="head dim (a multiple of 16)")
