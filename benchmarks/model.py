@@ -502,6 +502,8 @@ def main(argv=None) -> int:
         f"{peak_flops() or 'unknown'} FLOP/s", flush=True)
   dt = jnp.bfloat16
   lm, lm_params, lm_label = make_lm(args.lm, args.lm_path, dt)
+  from models.language import with_attention
+  lm = with_attention(lm, args.attention)  # flash: MiniLM's self-attention too
   todo = args.sizes.split(",")
 
   def budget(i, j):  # timed seconds of variant j of size i, None once --max-seconds is spent

@@ -30,6 +30,7 @@ _ACTIVATIONS = {
     "gelu_new": lambda x: jax.nn.gelu(x, approximate=True),
     "relu": jax.nn.relu,
 }
+ATTENTION = ("softmax", "flash")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,10 +49,15 @@ class BertConfig:
     attention_probs_dropout_prob: float = 0.1
     hidden_act: str = "gelu"
     dtype: Any = jnp.float32  # computation dtype (not from config.json); params stay float32
+    # self-attention (not from config.json): "softmax" (explicit) | "flash" (models.flash_attention:
+    # Pallas kernels, the weight dropout drawn in-kernel; the policy's attention="flash" sets it)
+    attention: str = "softmax"
 
     def __post_init__(self):
         if self.hidden_act not in _ACTIVATIONS:
             raise ValueError(f"hidden_act {self.hidden_act!r} not supported; valid: {sorted(_ACTIVATIONS)}")
+        if self.attention not in ATTENTION:
+            raise ValueError(f"attention {self.attention!r} not supported; valid: {list(ATTENTION)}")
         if self.hidden_size % self.num_attention_heads:
             raise ValueError(f"hidden_size {self.hidden_size} not divisible by "
                              f"{self.num_attention_heads} heads")
@@ -63,7 +69,8 @@ class BertConfig:
         if raw.get("position_embedding_type", "absolute") != "absolute":
             raise ValueError("only position_embedding_type='absolute' is supported")
         names = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: v for k, v in raw.items() if k in names and k != "dtype"}, **overrides)
+        return cls(**{k: v for k, v in raw.items() if k in names and k not in ("dtype", "attention")},
+                   **overrides)
 
 
 def padding_bias(mask: jax.Array) -> jax.Array:
@@ -83,11 +90,24 @@ class BertSelfAttention(nn.Module):
         q = split(nn.Dense(cfg.hidden_size, dtype=cfg.dtype, name="query")(x))
         k = split(nn.Dense(cfg.hidden_size, dtype=cfg.dtype, name="key")(x))
         v = split(nn.Dense(cfg.hidden_size, dtype=cfg.dtype, name="value")(x))
+        if cfg.attention == "flash":
+            return self._flash(q, k, v, bias, deterministic)
         logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32) / np.sqrt(dh) + bias
         weights = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
         weights = nn.Dropout(cfg.attention_probs_dropout_prob)(weights, deterministic=deterministic)
         out = jnp.einsum("bhqk,bkhd->bqhd", weights, v)
         return out.reshape(*x.shape[:-1], cfg.hidden_size)
+
+    def _flash(self, q, k, v, bias, deterministic):
+        """The same attention through models.flash_attention: the key mask is read back from the
+        padding bias (0 = valid); a padded key scores -1e30 there instead of float32 min, which
+        gives the same weights for every query (both underflow to 0 beside a valid key)."""
+        from models.flash_attention import flash_attend
+        rate = self.config.attention_probs_dropout_prob
+        drop = not deterministic and rate > 0
+        idx = jnp.arange(q.shape[1])
+        return flash_attend(q, k, v, idx, idx, bias[:, 0, 0, :] == 0.0, False, dropout_rate=rate,
+                            rng=self.make_rng("dropout") if drop else None, deterministic=not drop)
 
 
 class BertLayer(nn.Module):

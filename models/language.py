@@ -198,6 +198,16 @@ def language_model_module(name: str, path: str | Path | None = None, dtype=jnp.f
     return BertEncoder(BertConfig.from_json(config_file, dtype=dtype))
 
 
+def with_attention(lm, attention: str):
+    """The language model with the policy's attention implementation where it has one: a
+    `BertEncoder` takes "flash" (models.flash_attention) for its self-attention; every other
+    value, and T5 (its relative position bias is not in the kernel), keeps the explicit softmax."""
+    from models.bert import BertEncoder
+    if attention == "flash" and isinstance(lm, BertEncoder):
+        return lm.clone(config=dataclasses.replace(lm.config, attention="flash"))
+    return lm
+
+
 # ---------------------------------------------------------------------------------------------
 # Trainable-layer selection and layer-wise learning-rate decay (§4.2, §9.2).
 

@@ -14,11 +14,8 @@ BF16_TOL = 3e-2
 
 
 def reference(q, k, v, q_idx, k_idx, key_mask, causal, dropout=None, deterministic=True):
-  """`attend` with the bias of (q_idx, k_idx, key_mask, causal), whichever mask type it takes."""
-  if hasattr(controller, "AttnMask"):
-    mask = controller.AttnMask(q_idx, k_idx, key_mask, causal)
-  else:
-    mask = controller.attention_bias(q_idx, k_idx, key_mask, causal)
+  """`attend` with the mask of (q_idx, k_idx, key_mask, causal)."""
+  mask = controller.AttnMask(q_idx, k_idx, key_mask, causal)
   return controller.attend(q, k, v, mask, dropout, deterministic)
 
 
@@ -219,3 +216,33 @@ def test_triton_lowering_at_200m_shapes(lk, causal, rate):
   assert fwd.count("flash_fwd") >= 1
   for name in ("flash_fwd", "flash_bwd_dkv", "flash_bwd_dq"):
     assert name in bwd
+
+
+def test_bert_flash_self_attention_matches_softmax():
+  """BertConfig.attention="flash" (set by language.with_attention for the policy's "flash"):
+  the same encoder outputs and input gradients as the explicit softmax, padding included; with
+  dropout on it runs from the "dropout" rng; other modules pass through unchanged."""
+  from models.bert import BertConfig, BertEncoder
+  from models.language import with_attention
+  lm = BertEncoder(BertConfig(vocab_size=50, hidden_size=32, num_hidden_layers=2,
+                              num_attention_heads=2, intermediate_size=64))
+  flash = with_attention(lm, "flash")
+  assert flash.config.attention == "flash" and lm.config.attention == "softmax"
+  assert with_attention(lm, "xla") is lm
+  rng = np.random.default_rng(3)
+  x = jnp.asarray(rng.normal(size=(2, 21, 32)), jnp.float32)
+  mask = jnp.asarray(rng.random((2, 21)) > 0.3).at[:, 0].set(True)
+  params = lm.init(jax.random.key(0), x, mask, method=lm.encode)
+
+  def loss(mod, x):
+    return jnp.sum(jnp.sin(mod.apply(params, x, mask, method=mod.encode)))
+
+  np.testing.assert_allclose(np.asarray(flash.apply(params, x, mask, method=flash.encode)),
+                             np.asarray(lm.apply(params, x, mask, method=lm.encode)), atol=2e-5)
+  np.testing.assert_allclose(np.asarray(jax.grad(lambda x: loss(flash, x))(x)),
+                             np.asarray(jax.grad(lambda x: loss(lm, x))(x)), atol=2e-5)
+  out = flash.apply(params, x, mask, False, method=flash.encode,
+                    rngs={"dropout": jax.random.key(1)})
+  assert np.isfinite(np.asarray(out)).all()
+  with pytest.raises(ValueError, match="valid: \\['softmax', 'flash'\\]"):
+    BertConfig(attention="cudnn")

@@ -130,7 +130,7 @@ def build_model(config):
   else:
     lm, lm_params, _ = language.load_language_model(config.lm.name, config.lm.path or None,
                                                     mc.compute_dtype)
-  return mc, models.make_model(mc, lm), lm_params
+  return mc, models.make_model(mc, language.with_attention(lm, mc.attention)), lm_params
 
 
 def make_mesh() -> Mesh:
