@@ -134,7 +134,7 @@ pack() {
 
 for s in "$@"; do
   if ! declare -F "stage_$s" >/dev/null; then
-    echo "unknown stage $s; valid: env world worldjax prim primprobe model train gen oracles eval rollq" | tee -a "$OUT/log.txt"; continue
+    echo "unknown stage $s; valid: env world worldjax prim primprobe attention model train gen oracles eval rollq" | tee -a "$OUT/log.txt"; continue
   fi
   lim_var="LIMIT_$s"; lim=${!lim_var:-${LIMIT[$s]:-300}}
   echo "=== $s (limit ${lim}s) $(date -u +%T)" | tee -a "$OUT/log.txt"
@@ -147,5 +147,7 @@ for s in "$@"; do
   # LS_ITERATIONS are the solver's iteration limits, not lost contacts)
   over=$(tail -n +"$from" "$OUT/log.txt" | grep -o 'OverflowType\.[A-Z_]*' | sort | uniq -c | tr -s ' \n' ' ')
   echo "=== $s done rc=$rc in $((SECONDS - t0)) s; MJX-Warp overflow prints: ${over:-none}" | tee -a "$OUT/log.txt"
+  # the caches a fresh machine rebuilds (could they be carried? Warp's kernels are per sm arch)
+  echo "=== caches: warp $(du -sm ~/.cache/warp 2>/dev/null | cut -f1) MiB, jax $(du -sm /tmp/jax_cache 2>/dev/null | cut -f1) MiB" | tee -a "$OUT/log.txt"
   pack
 done
