@@ -31,9 +31,9 @@ STEPS = {"novel_adj_and_noun": (1, 3, 1.04), "twist": (1, 2, 1.6), "follow_motio
          "same_shape": (2, 3, 2.03), "manipulate_old_neighbor": (2, 2, 2.0),
          "pick_in_order_then_restore": (3, 4, 3.0)}
 # Deviations that take more steps than the peer's max: task 13's turn-clear pushes (the oracle's
-# `traverse_is_clear`: a lane push out and back first) take up to 10 (15 of 1000 kinematic L4
-# episodes, seed 7; mean 3.95).
-STEPS_MAX = {"sweep_without_touching": 10}
+# `traverse_preference`: a lane push out and back first) take up to 12 (13 of 1000 kinematic L4
+# episodes, seed 7, take 11 or 12; mean 4.22).
+STEPS_MAX = {"sweep_without_touching": 12}
 FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
@@ -461,6 +461,31 @@ def test_touching_oracle_turns_clear_of_the_block_it_pushed(run):
       assert not bool(t13.traverse_is_clear(env.ep, pos, quat, 2, router))
   env.put(2, [0.70, 0.05], 0.3)  # where no push ends: not pushed last
   assert not bool(t13.last_push(jnp.asarray(env.pos[2, :2]), jnp.asarray(env.quat[2]))[0].any())
+
+
+def test_touching_oracle_turns_off_its_block_without_a_clear_push(run):
+  """Task 13, the state before the H200's miss 164 (d3ef1d8, step 2): the block just pushed along
+  the lane (true push -174 deg) also fits a push at -148 deg, for which no target's move is clear
+  (`traverse_is_clear` rejects all 16), so the oracle took the router's push into the rectangle,
+  whose blade move passed over the block (flung 29 cm on the GPU). The fallback now takes the
+  target with the fewest crossings (`traverse_preference`): its move clears the block."""
+  _only(run, "sweep_without_touching")
+  from vimajax.tasks import sweep_push
+  t13 = run["task"].module
+  env = Env(run, _find(run, lambda e: int(e.params[0]) == 1))
+  env.put(2, [0.3970, -0.1971], -2.3806)
+  pos, quat = jnp.asarray(env.pos), jnp.asarray(env.quat)
+  targets = sweeps.phase_candidates_13(pos[2, :2])[0]
+  assert not any(bool(t13.traverse_is_clear(env.ep, pos, quat, 2, t)) for t in targets)
+  true_dir = sweep_push.push_direction(jnp.array([0.6672, -0.1639]), jnp.array([0.37, -0.19375]))
+  router = jnp.array([0.39, 0.0])
+  old = sweep_push.blade_traverse_gap(pos[2, :2], quat[2], true_dir,
+                                      t13.push_start(env.ep, pos, quat, 2, router), router)
+  assert float(old) < 0.0
+  a = run["task"].oracle(None, env.ep, env.state, pos, quat)
+  gap = sweep_push.blade_traverse_gap(pos[2, :2], quat[2], true_dir, a.pose0_position,
+                                      a.pose1_position)
+  assert float(gap) > t13.TRAVERSE_MARGIN, a
 
 
 def test_sweep_geometry_matches_spec(run):

@@ -70,9 +70,11 @@ def choose_push(episode, state, obj_pos, obj_quat, candidates_fn, avoid_collater
   With it (deviation), blocks are ranked by priority (higher first; e.g. the router's phase, so a
   block on its way is finished first) and then goal order, and the first (block, target) whose
   push `push_is_clean` (with `clearance`, `margin`) is taken; if none is clean, VIMA's choice.
-  prefer(episode, obj_pos, obj_quat, slot, target) -> bool [] (optional): among the clean pushes,
-  blocks with a preferred one come first and take their first preferred target (task 13: the
-  blade's move to the start does not pass over the block it has just pushed).
+  prefer(episode, obj_pos, obj_quat, slot, target) -> bool or float [] (optional): a push is
+  preferred where it is True or >= 0. Among the clean pushes, blocks with a preferred one come
+  first; the block taken takes its first target of the highest preference (bool: its first
+  preferred one, else its first clean one; task 13: fewest ways the blade's move to the start can
+  pass over the block it has just pushed).
   Returns (slot [], target [2]).
   """
   g = episode.goals
@@ -88,20 +90,21 @@ def choose_push(episode, state, obj_pos, obj_quat, candidates_fn, avoid_collater
     clean = jax.vmap(lambda t: push_is_clean(episode, obj_pos, obj_quat, s, t, pending_slots,
                                              clearance=clearance, margin=margin))(targets)
     if prefer is None:
-      return targets, prio, clean, clean
-    return targets, prio, clean, clean & jax.vmap(
-        lambda t: prefer(episode, obj_pos, obj_quat, s, t))(targets)
+      return targets, prio, clean, jnp.zeros(clean.shape, jnp.float32)
+    pref = jax.vmap(lambda t: prefer(episode, obj_pos, obj_quat, s, t))(targets)
+    if pref.dtype == jnp.bool_:
+      pref = pref.astype(jnp.float32) - 1.0  # preferred 0, else -1
+    return targets, prio, clean, pref
 
-  # targets [G, K, 2], prio [G], clean and liked [G, K]
-  targets, prio, clean, liked = jax.vmap(per_goal)(jnp.arange(g.obj.shape[0]))
+  # targets [G, K, 2], prio [G], clean and pref [G, K] (liked: pref >= 0)
+  targets, prio, clean, pref = jax.vmap(per_goal)(jnp.arange(g.obj.shape[0]))
   usable = clean & state.remaining[:, None]
-  liked = liked & usable
-  has_liked = jnp.any(liked, -1)
+  has_liked = jnp.any(usable & (pref >= 0.0), -1)
   num_g = g.obj.shape[0]
   rank = prio * num_g - jnp.arange(num_g) + jnp.where(has_liked, 4.0 * num_g, 0.0)
   score = jnp.where(jnp.any(usable, -1), rank, -jnp.inf)
   gi = jnp.argmax(score)
-  ki = jnp.argmax(jnp.where(has_liked[gi], liked[gi], usable[gi]))
+  ki = jnp.argmax(jnp.where(usable[gi], pref[gi], -jnp.inf))
   found = jnp.any(usable)
   slot = jnp.where(found, g.obj[gi], first)
   fallback = candidates_fn(obj_pos[first, :2])[2]

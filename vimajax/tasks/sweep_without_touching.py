@@ -24,7 +24,12 @@ onto the line: clean pushes now use turned footprints (`sweep_push.footprint_rea
 replayed step-1 state of that miss now gets the target (0.37, -0.234), not (0.37, -0.194). The
 H200 then measured 94.2% (58 failures): 57 were the block just pushed flung out of the workspace
 by the blade's move to the next start (a ~90 deg turn over it, not the descent), so the oracle
-now prefers pushes whose move stays clear of it (`traverse_is_clear`, not yet run on a GPU).
+now prefers pushes whose move stays clear of it (`traverse_is_clear`). With that the H200 measured
+97.2% (d3ef1d8, 28 failures, all a block out of the workspace under the blade's move between two
+pushes: 14 the block just pushed, pushed again; 8 the block just pushed, passed on the way to
+another; 3 the block about to be pushed; 3 another). Where no push is clear the oracle now takes
+the target with the fewest crossings over a wider set of fitted last pushes
+(`traverse_preference`, not yet run on a GPU).
 """
 from __future__ import annotations
 
@@ -133,9 +138,14 @@ _ALL_TARGETS = np.concatenate([np.concatenate([c, c * np.float32([1, -1])])
 
 
 def last_push(block_xy, block_quat):
+  """See `_fits`: the LAST_PUSH_KEEP best."""
+  return _fits(block_xy, block_quat, LAST_PUSH_KEEP)
+
+
+def _fits(block_xy, block_quat, keep: int):
   """Which of the oracle's targets (any phase, either side, or straight along the block's own y)
   the last push of the block at block_xy [2] may have gone to, if it was pushed last: the
-  LAST_PUSH_KEEP best fits as (match [K], directions [K, 2]). Its distance to the target is
+  `keep` best fits as (match [K], directions [K, 2]). Its distance to the target is
   CARRY_SHORT (the kinematic push) or, in physics, PUSH_SHORT - BLADE_HALF_THICK - its turned
   reach along the push (H200 Records: within -0.1..+0.2 cm of that for 5-95% of pushes)."""
   own = jnp.stack([jnp.float32(sweep_geometry.CANDIDATES_13[1][0, 0]), block_xy[1]])
@@ -145,7 +155,7 @@ def last_push(block_xy, block_quat):
   reach = jax.vmap(lambda d: sweep_push.footprint_reach(block_quat[None], d)[0])(dirs)
   physics = sweep_push.PUSH_SHORT - sweep_push.BLADE_HALF_THICK - reach
   miss = jnp.minimum(jnp.abs(gap - physics), jnp.abs(gap - sweep_push.CARRY_SHORT))
-  best = jnp.argsort(miss)[:LAST_PUSH_KEEP]
+  best = jnp.argsort(miss)[:keep]
   return miss[best] < LAST_PUSH_TOL, dirs[best]
 
 
@@ -166,8 +176,44 @@ def traverse_is_clear(episode, obj_pos, obj_quat, slot, target):
   return (travel >= MIN_TRAVEL) & jnp.all(~match | clear)
 
 
+# Where no push is clear, the target with the fewest crossings over a wider set of last pushes:
+# up to FEWEST_KEEP fits (one per direction), turned by FEWEST_SLACK. H200, d3ef1d8, 1000 L4
+# episodes, seed 7: 14 of the 28 misses were the block just pushed, pushed again with a 70-87 deg
+# turn over it; 12 of them had no clear push (in 8 a second fit 25-180 deg off the recorded push
+# rejected every target, in 4 none was clear) and took the first clean one, and 2 took one judged
+# clear from a fit 13-15 deg off the recorded push. In a kinematic run (1000 episodes, the blade
+# placed as in physics) moves over the block just pushed and pushed again went 125 -> 51.
+FEWEST_KEEP = 4
+FEWEST_SLACK = np.array([-0.26, -0.13, 0.0, 0.13, 0.26], np.float32)  # rad, +-15 deg
+
+
+def own_crossings(episode, obj_pos, obj_quat, slot, target):
+  """Of the last pushes of block `slot` itself that the wider set allows (see FEWEST_KEEP), how
+  many leave the blade where its move to the start of the push to `target` comes within
+  TRAVERSE_MARGIN of the block (`sweep_push.blade_traverse_gap`). int32 []."""
+  match, dirs = _fits(obj_pos[slot, :2], obj_quat[slot], FEWEST_KEEP)
+  # two targets in one direction (the lane spot and the block's own y) are one push
+  match &= ~jnp.any((dirs @ dirs.T > np.cos(0.05)) & jnp.tri(FEWEST_KEEP, k=-1, dtype=bool), -1)
+  pose0 = push_start(episode, obj_pos, obj_quat, slot, target)
+  c, s = jnp.cos(FEWEST_SLACK), jnp.sin(FEWEST_SLACK)
+  turned = jnp.stack([c[None] * dirs[:, :1] - s[None] * dirs[:, 1:],
+                      s[None] * dirs[:, :1] + c[None] * dirs[:, 1:]], -1)  # [K, R, 2]
+  gaps = jax.vmap(jax.vmap(lambda e: sweep_push.blade_traverse_gap(
+      obj_pos[slot, :2], obj_quat[slot], e, pose0, target)))(turned)
+  return jnp.sum(match[:, None] & (gaps <= TRAVERSE_MARGIN)).astype(jnp.int32)
+
+
+def traverse_preference(episode, obj_pos, obj_quat, slot, target):
+  """The oracle's `prefer`: 0 where `traverse_is_clear`, else -(1 + `own_crossings`) (-1e3 for a
+  push that moves its block less than MIN_TRAVEL). float []."""
+  travel = jnp.linalg.norm(target - obj_pos[slot, :2]) - sweep_push.CARRY_SHORT
+  n = own_crossings(episode, obj_pos, obj_quat, slot, target).astype(jnp.float32)
+  clear = traverse_is_clear(episode, obj_pos, obj_quat, slot, target)
+  return jnp.where(travel < MIN_TRAVEL, -1e3, jnp.where(clear, 0.0, -1.0 - n))
+
+
 oracle = sweep_oracle.make_oracle(_candidates, True, CLEARANCE, LINE_MARGIN, start=push_start,
-                                  prefer=traverse_is_clear)
+                                  prefer=traverse_preference)
 
 
 oracle_vima = sweep_oracle.make_oracle(_candidates, False)  # VIMA's: the first pending goal's block
