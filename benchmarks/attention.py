@@ -95,16 +95,18 @@ def time_step(fn, args, iters: int) -> float:
   return (time.perf_counter() - t0) / iters
 
 
-def deviation(cfg, q, k, v, g, mask) -> float:
+def outputs_and_grads(fns, q, k, v, g):
+  """(output, dq, dk, dv) without dropout, from step_fn's pair for rate 0."""
+  key = jax.random.key(0)
+  grad, out = fns
+  return (out(q, k, v, key), *grad(q, k, v, g, key))
+
+
+def deviation(ref, flash) -> float:
   """Largest |flash - softmax| over the output and the three grads (no dropout, the same bf16
   inputs), each relative to the largest |softmax| value of that tensor."""
-  key = jax.random.key(0)
   worst = 0.0
-  ref_grad, ref_out = step_fn("softmax", mask, 0.0)
-  fl_grad, fl_out = step_fn("flash", mask, 0.0, cfg)
-  pairs = [(ref_out(q, k, v, key), fl_out(q, k, v, key))]
-  pairs += list(zip(ref_grad(q, k, v, g, key), fl_grad(q, k, v, g, key)))
-  for a, b in pairs:
+  for a, b in zip(ref, flash):
     a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
     worst = max(worst, float(np.abs(a - b).max() / (np.abs(a).max() + 1e-9)))
   return worst
@@ -124,6 +126,7 @@ def run(args) -> dict:
         "attention", metric, value, unit, backend=jax.default_backend(), num_envs=args.batch,
         config=c, path=args.results)
     base = time_step(step_fn("softmax", mask, rate)[0], (q, k, v, g, key), args.iters)
+    ref = outputs_and_grads(step_fn("softmax", mask, 0.0), q, k, v, g)  # once per case
     row(f"{case} softmax fwd+bwd", base * 1e3, "ms", dict(conf, impl="softmax"))
     print(f"[attention] {case} softmax: {base * 1e3:.2f} ms ({flops / base / 1e12:.1f} TFLOP/s)",
           flush=True)
@@ -131,7 +134,7 @@ def run(args) -> dict:
       c = dict(conf, impl="flash", block_q=cfg[0], block_k=cfg[1], num_warps=cfg[2])
       try:
         t = time_step(step_fn("flash", mask, rate, cfg)[0], (q, k, v, g, key), args.iters)
-        dev = deviation(cfg, q, k, v, g, mask)
+        dev = deviation(ref, outputs_and_grads(step_fn("flash", mask, 0.0, cfg), q, k, v, g))
       except Exception as e:  # a config Triton rejects: say so and go on
         print(f"[attention] {case} flash {cfg}: failed: {type(e).__name__}: {str(e)[:300]}",
               flush=True)

@@ -51,6 +51,14 @@ def assert_close(a, b, tol):
                              rtol=tol)
 
 
+def assert_same_outputs_and_grads(flash, ref, q, k, v):
+  """jit(flash) and jit(ref) give the same output (F32_TOL) and grads wrt q, k, v (2x)."""
+  flash, ref = jax.jit(flash), jax.jit(ref)
+  assert_close(flash(q, k, v), ref(q, k, v), F32_TOL)
+  for g, g_ref in zip(grads(flash, q, k, v), grads(ref, q, k, v)):
+    assert_close(g, g_ref, 2 * F32_TOL)
+
+
 @pytest.mark.parametrize("length,causal,blocks", [
     (37, True, (16, 16)), pytest.param(64, True, (32, 16), marks=pytest.mark.slow),
     (130, True, (64, 64)), (130, False, (64, 32))])
@@ -82,12 +90,9 @@ def test_cross_attention_and_decode_indices():
   q, k, v, mask = inputs(21, 50)
   q_idx, k_idx = jnp.arange(21), jnp.arange(50)
   for qi, causal in ((q_idx, False), (q_idx + 20, True)):
-    flash = jax.jit(lambda q, k, v: flash_attend(q, k, v, qi, k_idx, mask, causal, block_q=16,
-                                                 block_k=16))
-    ref = jax.jit(lambda q, k, v: reference(q, k, v, qi, k_idx, mask, causal))
-    assert_close(flash(q, k, v), ref(q, k, v), F32_TOL)
-    for g, g_ref in zip(grads(flash, q, k, v), grads(ref, q, k, v)):
-      assert_close(g, g_ref, 2 * F32_TOL)
+    assert_same_outputs_and_grads(
+        lambda q, k, v: flash_attend(q, k, v, qi, k_idx, mask, causal, block_q=16, block_k=16),
+        lambda q, k, v: reference(q, k, v, qi, k_idx, mask, causal), q, k, v)
 
 
 def test_query_without_any_past_key_matches_attend():
@@ -95,12 +100,9 @@ def test_query_without_any_past_key_matches_attend():
   padded keys must still get 0 and no key block may be skipped for it."""
   q, k, v, mask = inputs(37, 37)
   q_idx, k_idx = jnp.arange(37) - 5, jnp.arange(37)
-  flash = jax.jit(lambda q, k, v: flash_attend(q, k, v, q_idx, k_idx, mask, True, block_q=16,
-                                               block_k=16))
-  ref = jax.jit(lambda q, k, v: reference(q, k, v, q_idx, k_idx, mask, True))
-  assert_close(flash(q, k, v), ref(q, k, v), F32_TOL)
-  for g, g_ref in zip(grads(flash, q, k, v), grads(ref, q, k, v)):
-    assert_close(g, g_ref, 2 * F32_TOL)
+  assert_same_outputs_and_grads(
+      lambda q, k, v: flash_attend(q, k, v, q_idx, k_idx, mask, True, block_q=16, block_k=16),
+      lambda q, k, v: reference(q, k, v, q_idx, k_idx, mask, True), q, k, v)
 
 
 def max_err(a, b):
@@ -133,13 +135,11 @@ def test_dropout_matches_explicit_mask(length, causal):
   q, k, v, mask = inputs(length, length)
   idx = jnp.arange(length)
   keep = dropout_keep_mask(dropout_seed(rng), B, H, length, length, rate)
-  flash = jax.jit(lambda q, k, v: flash_attend(q, k, v, idx, idx, mask, causal, rate, rng, False,
-                                               block_q=16, block_k=32))
-  ref = jax.jit(lambda q, k, v: reference(q, k, v, idx, idx, mask, causal,
-                                          KeepDropout(keep, rate), False))
-  assert_close(flash(q, k, v), ref(q, k, v), F32_TOL)
-  for g, g_ref in zip(grads(flash, q, k, v), grads(ref, q, k, v)):
-    assert_close(g, g_ref, 2 * F32_TOL)
+  assert_same_outputs_and_grads(
+      lambda q, k, v: flash_attend(q, k, v, idx, idx, mask, causal, rate, rng, False, block_q=16,
+                                   block_k=32),
+      lambda q, k, v: reference(q, k, v, idx, idx, mask, causal, KeepDropout(keep, rate), False),
+      q, k, v)
 
 
 def test_dropout_keep_fraction_and_streams():
