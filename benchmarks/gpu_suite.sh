@@ -12,6 +12,10 @@ export OUT=${OUT:-/tmp/out}
 export ART=${ART:-/tmp/artifacts}
 mkdir -p "$OUT" "$ART"
 export MJX_WARP_ENABLED=true PYTHONUNBUFFERED=1
+# a stage cut by its limit gets SIGABRT first, so faulthandler prints where each Python thread
+# was (session 18: a stage printed nothing for 200 s, and whether it was compiling or stepping
+# stayed open)
+export PYTHONFAULTHANDLER=1
 # egl where libEGL exists, else osmesa, else classic GL off (vimajax/headless.py): the GPU host has
 # no libEGL, and import mujoco fails with MUJOCO_GL=egl there. Warp rendering needs no GL.
 export MUJOCO_GL=${MUJOCO_GL:-$(python3 vimajax/headless.py)}
@@ -142,7 +146,7 @@ for s in "$@"; do
   echo "=== $s (limit ${lim}s) $(date -u +%T)" | tee -a "$OUT/log.txt"
   t0=$SECONDS; from=$(($(wc -l < "$OUT/log.txt") + 1))
   export -f "stage_$s"
-  timeout -k 10 "$lim" bash -c "stage_$s" 2>&1 | grep --line-buffered -v '^Module .* took' | tee -a "$OUT/log.txt"
+  timeout -s ABRT -k 10 "$lim" bash -c "stage_$s" 2>&1 | grep --line-buffered -v '^Module .* took' | tee -a "$OUT/log.txt"
   rc=${PIPESTATUS[0]}
   # MJX-Warp prints each overflow once per world and step (its second line names the type): a
   # contact/constraint buffer overflow drops contacts, so count them per stage (ITERATIONS and

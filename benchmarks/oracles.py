@@ -122,6 +122,7 @@ def run_group(level, names, *, seeds, num_envs, executor, world, log=print, queu
   sampler = R.make_sampler(ts, chunk=R.SAMPLER_CHUNK)  # one compile per task, whatever the mix
   eps, tasks, attempts, resampled = _sample(ts, sampler, level, names, seeds, num_envs)
   t_sample = time.time() - t0
+  log(f"  {level}: sampled {len(tasks)} episodes in {t_sample:.1f} s")
   all_keys = request_keys([(t, int(a), ORACLE_SEED) for t, a in zip(tasks, attempts)], level)
   ex = R.KinematicExecutor() if executor == "kinematic" else R.PhysicsExecutor(world)
   from vimajax.rollout_queue import make_runner
@@ -139,6 +140,8 @@ def run_group(level, names, *, seeds, num_envs, executor, world, log=print, queu
     keys = jax.vmap(lambda k: jax.random.fold_in(k, 0x5EED))(
         jnp.asarray(all_keys[pad]))
     t = time.time()
+    if t_compile is None:
+      log(f"  {level}: first batch (compile + run) from {time.strftime('%H:%M:%S')}")
     rec = jax.device_get(roll(batch, None, keys, len(idx)))
     dt = time.time() - t
     if t_compile is None:
