@@ -125,6 +125,9 @@ def _controller_inputs(e=16, length=7, lp=5, seed=4):
   return x, mask, pos, prompt, pmask
 
 
+# slow-marked (23 + ~15 s of the fresh-clone CI, session 19): "xla" is an A/B option; the decode
+# and GPTStack test below keeps it in CI
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype,tol", [(jnp.float32, 1e-5), (jnp.bfloat16, 1e-2)])
 def test_xla_attention_matches_softmax_outputs_and_grads(dtype, tol):
   x, mask, pos, prompt, pmask = _controller_inputs()
@@ -176,6 +179,8 @@ def test_attention_option_errors():
   no_drop.apply(p, x, mask, pos, deterministic=False, rngs={"dropout": jax.random.key(1)})
 
 
+# slow-marked (32 s of the fresh-clone CI, session 19); flash through the controller stays in CI
+@pytest.mark.slow
 def test_model_config_attention_reaches_the_policy_and_cli_checks_it(tmp_path):
   """ModelConfig.attention: the whole tiny VIMA policy gives the same outputs with "xla" as with
   "softmax" (deterministic); unknown values and fused attention with dropout are errors."""

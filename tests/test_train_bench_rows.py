@@ -148,6 +148,8 @@ def test_max_seconds_spent_skips_the_size(dataset, tmp_path, capsys):
   assert not out.exists()
 
 
+# slow-marked (38 s of the fresh-clone CI, session 19); the other row tests stay in CI
+@pytest.mark.slow
 def test_step_rows_are_written_before_a_hanging_pipeline(dataset, tmp_path, capsys, monkeypatch):
   out = tmp_path / "rows.csv"
   fake = HangingBatches(out)
