@@ -206,6 +206,9 @@ def test_model_config_attention_reaches_the_policy_and_cli_checks_it(tmp_path):
     bm.main(["--sizes", "2M", "--attention", "ring"])
 
 
+# slow-marked (35 s of the fresh-clone CI, session 19); tests/test_flash_attention.py checks the
+# kernels against softmax in CI
+@pytest.mark.slow
 def test_flash_attention_matches_softmax_through_the_controller():
   """attention="flash" (Pallas kernels, interpreted on the CPU): the same XAttnGPT outputs and
   gradients as "softmax" without dropout, the same KV-cache decode and GPT stack, and the same

@@ -81,7 +81,10 @@ def vit_pair(dtype, pool="cls"):
 
 
 # "patches" (the baselines' pooling) is slow-marked: ~20 s in CI, the same ViT blocks as "cls"
-@pytest.mark.parametrize("pool", ["cls", pytest.param("patches", marks=pytest.mark.slow)])
+# both slow-marked (cls 43 s of the fresh-clone CI, session 19): the levers are the default path,
+# which every policy test runs; this checks them against the old einsum/conv path
+@pytest.mark.slow
+@pytest.mark.parametrize("pool", ["cls", "patches"])
 def test_vit_levers_same_params_outputs_grads(pool):
   x = jax.random.normal(jax.random.key(0), (6, 32, 32, 3))
   new, old = vit_pair(jnp.float32, pool)

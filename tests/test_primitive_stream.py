@@ -120,6 +120,7 @@ def _assert_same(got, want):
   assert np.all(np.abs(info.steps - info0.steps) <= 1), (info.steps, info0.steps)
 
 
+@pytest.mark.slow  # the stream fixture (~53 s of the fresh-clone CI, session 19); lockstep is the default
 def test_stream_matches_lockstep_batches(stream, lockstep):
   """Rare refills through LANES < N lanes: trials still match the lockstep batches."""
   _assert_same(stream, lockstep)
@@ -136,6 +137,7 @@ def test_stream_matches_lockstep_batches(stream, lockstep):
   assert info.steps[N:N + LANES].min() > REFILL_EVERY
 
 
+@pytest.mark.slow  # the stream fixture (~53 s of the fresh-clone CI, session 19); lockstep is the default
 def test_every_trial_written_once_and_nan_action_fails_alone(stream):
   pos, _, info = stream
   assert np.all(info.steps >= 0)  # -1: a trial never written
