@@ -179,7 +179,8 @@ def test_attention_option_errors():
   no_drop.apply(p, x, mask, pos, deterministic=False, rngs={"dropout": jax.random.key(1)})
 
 
-# slow-marked (32 s of the fresh-clone CI, session 19); flash through the controller stays in CI
+# slow-marked (32 s of the fresh-clone CI, session 19): ModelConfig.attention reaching the policy
+# is checked in the slow suite only; test_attention_option_errors keeps the error in CI
 @pytest.mark.slow
 def test_model_config_attention_reaches_the_policy_and_cli_checks_it(tmp_path):
   """ModelConfig.attention: the whole tiny VIMA policy gives the same outputs with "xla" as with

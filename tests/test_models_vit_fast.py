@@ -80,9 +80,8 @@ def vit_pair(dtype, pool="cls"):
   return mk("elementwise", "dense"), mk("einsum", "conv")
 
 
-# "patches" (the baselines' pooling) is slow-marked: ~20 s in CI, the same ViT blocks as "cls"
-# both slow-marked (cls 43 s of the fresh-clone CI, session 19): the levers are the default path,
-# which every policy test runs; this checks them against the old einsum/conv path
+# slow-marked (cls 43 s, patches ~20 s of the fresh-clone CI): the levers are the default path,
+# which every policy test runs in CI; this checks them against the old einsum/conv path
 @pytest.mark.slow
 @pytest.mark.parametrize("pool", ["cls", "patches"])
 def test_vit_levers_same_params_outputs_grads(pool):
