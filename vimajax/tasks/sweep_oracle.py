@@ -24,7 +24,7 @@ def first_pending_block(episode, state):
 
 
 def push_is_clean(episode, obj_pos, obj_quat, slot, target, pending_slots, num_sub: int = 4,
-                  clearance: float = 0.0, margin: float = 0.0):
+                  clearance: float = 0.0, margin: float = 0.0, pending_clearance: float = 0.0):
   """Whether pushing block `slot` to `target` keeps every rule, as the kinematic push model
   predicts: it carries no other pending swept block (`pending_slots` bool [S]; carried blocks
   would later enter the zone together), no swept block meets the line, no distractor reaches the
@@ -32,7 +32,9 @@ def push_is_clean(episode, obj_pos, obj_quat, slot, target, pending_slots, num_s
   also end at least that far (centre to centre, xy) from every other movable object: the model
   does not push blocks with blocks, and in physics a block driven into one already placed shoves
   it on (task 12 lost 1.8% of its episodes to a placed block shoved onto the line). With `margin`
-  > 0 the line and the zone (for distractors) are grown by that much in these tests. The model's
+  > 0 the line and the zone (for distractors) are grown by that much in these tests. With
+  `pending_clearance` > 0 it must end at least that far from every other pending swept block
+  (room for the blade to start the later push of either between them). The model's
   corridor uses each block's turned footprint (`footprint_reach`, up to 2.12 cm across the push
   at 45 deg), not the unturned 1.5 cm: in physics (H100, MJX-Warp, task 13 L4 attempt 935) the
   blade clipped a turned pending block 4.4 cm beside the push line and dragged it onto the line.
@@ -58,18 +60,20 @@ def push_is_clean(episode, obj_pos, obj_quat, slot, target, pending_slots, num_s
   extra = jnp.any(now_in & ~was_in & act[SWEPT] & (jnp.asarray(SWEPT) != slot))
   gap = jnp.linalg.norm(final[:, :2] - final[slot, :2], axis=-1)
   crowded = jnp.any((gap < clearance) & movable & (slots != slot))
+  crowded |= jnp.any((gap < pending_clearance) & pending_slots & (slots != slot))
   return ~(carries | line_hit | dis_in | extra | crowded)
 
 
 def choose_push(episode, state, obj_pos, obj_quat, candidates_fn, avoid_collateral: bool,
-                clearance: float = 0.0, margin: float = 0.0, prefer=None):
+                clearance: float = 0.0, margin: float = 0.0, prefer=None,
+                pending_clearance: float = 0.0):
   """The block the oracle pushes and its push target.
 
   candidates_fn: block xy [2] -> (targets [K, 2], priority [], VIMA's push target [2]).
   Without `avoid_collateral` this is VIMA's oracle: the first pending goal's block to its target.
   With it (deviation), blocks are ranked by priority (higher first; e.g. the router's phase, so a
   block on its way is finished first) and then goal order, and the first (block, target) whose
-  push `push_is_clean` (with `clearance`, `margin`) is taken; if none is clean, VIMA's choice.
+  push `push_is_clean` (with `clearance`, `margin`, `pending_clearance`) is taken; if none is clean, VIMA's choice.
   prefer(episode, obj_pos, obj_quat, slot, target) -> bool or float [] (optional): a push is
   preferred where it is True or >= 0. Among the clean pushes, blocks with a preferred one come
   first; the block taken takes its first target of the highest preference (bool: its first
@@ -88,7 +92,8 @@ def choose_push(episode, state, obj_pos, obj_quat, candidates_fn, avoid_collater
     s = g.obj[i]
     targets, prio, _ = candidates_fn(obj_pos[s, :2])
     clean = jax.vmap(lambda t: push_is_clean(episode, obj_pos, obj_quat, s, t, pending_slots,
-                                             clearance=clearance, margin=margin))(targets)
+                                             clearance=clearance, margin=margin,
+                                             pending_clearance=pending_clearance))(targets)
     if prefer is None:
       return targets, prio, clean, jnp.zeros(clean.shape, jnp.float32)
     pref = jax.vmap(lambda t: prefer(episode, obj_pos, obj_quat, s, t))(targets)
@@ -116,14 +121,14 @@ def to_action(start_xy, target_xy) -> base.Action:
 
 
 def make_oracle(candidates, avoid_collateral: bool = True, clearance: float = 0.0,
-                margin: float = 0.0, start=None, prefer=None):
+                margin: float = 0.0, start=None, prefer=None, pending_clearance: float = 0.0):
   """A sweep task's oracle: candidates(episode) -> candidates_fn of `choose_push`.
   start(episode, obj_pos, obj_quat, slot, target) -> pose0 xy [2]; None: the block centre (VIMA).
-  prefer: see `choose_push`."""
+  prefer, pending_clearance: see `choose_push`."""
   def oracle(key, episode, state, obj_pos, obj_quat) -> base.Action:
     del key
     s, t = choose_push(episode, state, obj_pos, obj_quat, candidates(episode), avoid_collateral,
-                       clearance, margin, prefer)
+                       clearance, margin, prefer, pending_clearance)
     pose0 = obj_pos[s, :2] if start is None else start(episode, obj_pos, obj_quat, s, t)
     return to_action(pose0, t)
   return oracle

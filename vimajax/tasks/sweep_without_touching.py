@@ -35,7 +35,11 @@ pushed, pushed again; 8 the block just pushed, passed; 3 the block about to be p
 Whatever the oracle picks, the push primitive now makes such moves high: its approach rises to
 `PrimitiveConfig.push_transfer_clear` (8 cm) over the highest top first wherever the move passes
 over an object (`vimajax.control._push_approach`; CPU: the blade's lowest point over the block
-2.9-3.1 -> 8.0-8.5 cm; not yet run on a GPU).
+2.9-3.1 -> 8.0-8.5 cm; not yet run on a GPU). With that the CPU (MJX-Warp, 80efec1) measured
+99.5% (5 failures, all one kind: two pending blocks parked in the lane 5 cm apart, then the inner
+one pushed into the rectangle with the blade started on the outer one), so pending blocks now end
+PENDING_CLEARANCE (6.5 cm) apart and the blade starts START_ROOM (1 cm) off every other object
+where it can (`push_start`; not yet run on a GPU).
 """
 from __future__ import annotations
 
@@ -95,26 +99,53 @@ LINE_MARGIN = 0.03
 # the start, not its descent; see `traverse_is_clear`. 4 cm keeps the blade's turn off the block
 # for turns up to ~70 deg in `sweep_push.blade_traverse_gap`.)
 START_BACKOFFS = (0.04, 0.03, 0.02, 0.015, 0.01, 0.005, 0.0)
+# Deviation: the blade at its start (PUSH_BACKOFF behind pose0) keeps START_ROOM from every other
+# movable object, where a backoff allows it. The corridor test alone let the largest backoff put
+# the blade on the block behind: it keeps that block's centre out of the blade's path, not its
+# footprint clear of the blade, so the blade started 0.05 cm off it or over it (-0.16 cm). All 5
+# misses of the CPU physics run (MJX-Warp, 1000 L4 episodes, seed 7, HEAD 80efec1: attempts 116,
+# 209, 434, 571, 621) were this: two pending blocks parked in the lane 5 cm apart (the second by a
+# phase-2 push along its own y), then the inner one pushed into the rectangle with the blade
+# started on the outer one, which (and often the inner one too) went 2-34 m out of the workspace.
+# 1 cm is the push's descent tolerance (`PrimitiveConfig.push_align_tol`); the blade also stays
+# OWN_ROOM off the block it pushes (a smaller backoff brings it nearer). Pending blocks also end
+# PENDING_CLEARANCE apart, so that such a start exists (5 cm left 1-1.5 cm between two blocks for
+# the 0.5 cm blade; 6.5 cm straight behind leaves both rooms at a 1 cm backoff).
+START_ROOM = 0.01
+OWN_ROOM = 0.005
+PENDING_CLEARANCE = 0.065
 
 
 def push_start(episode, obj_pos, obj_quat, slot, target):
   """pose0 [2] of the push of block `slot` to `target` [2]: the block centre moved back along
-  the push by the largest START_BACKOFFS entry that stays in the workspace and leaves the set of
+  the push by the largest START_BACKOFFS entry that stays in the workspace, leaves the set of
   blocks the kinematic push model carries (`sweeps.push_hits`, with the turned footprints of
-  `sweep_push.footprint_reach` as in `sweep_oracle.push_is_clean`) unchanged."""
+  `sweep_push.footprint_reach` as in `sweep_oracle.push_is_clean`) unchanged and keeps the blade
+  at its start START_ROOM clear of every other movable object and OWN_ROOM clear of the block
+  (`sweep_push.blade_footprint_gap`); without such an entry, the largest of the first two kinds
+  (0 always is)."""
   movable = episode.layout.active & ~episode.layout.fixed
   centre = obj_pos[slot, :2]
   d = sweep_push.push_direction(centre, target)
   reach = sweep_push.footprint_reach(obj_quat, d)
   hits = sweeps.push_hits(obj_pos, movable, centre, target, reach)
   backoffs = jnp.asarray(START_BACKOFFS, jnp.float32)
+  others = movable & (jnp.arange(movable.shape[0]) != slot)
 
   def usable(k):
     p = centre - k * d
     inside = jnp.all(p >= jnp.asarray(sweeps.WS_LOW)) & jnp.all(p <= jnp.asarray(sweeps.WS_HIGH))
     return inside & jnp.all(sweeps.push_hits(obj_pos, movable, p, target, reach) == hits)
 
+  def roomy(k):
+    blade = centre - (k + sweep_push.PUSH_BACKOFF) * d
+    gaps = jax.vmap(lambda xy, q: sweep_push.blade_footprint_gap(blade, d, xy, q))(
+        obj_pos[:, :2], obj_quat)
+    return jnp.all(~others | (gaps >= START_ROOM)) & (gaps[slot] >= OWN_ROOM)
+
   ok = jax.vmap(usable)(backoffs) | (backoffs == 0.0)
+  room = ok & jax.vmap(roomy)(backoffs)
+  ok = jnp.where(jnp.any(room), room, ok)
   return centre - backoffs[jnp.argmax(ok)] * d
 
 
@@ -219,7 +250,7 @@ def traverse_preference(episode, obj_pos, obj_quat, slot, target):
 
 
 oracle = sweep_oracle.make_oracle(_candidates, True, CLEARANCE, LINE_MARGIN, start=push_start,
-                                  prefer=traverse_preference)
+                                  prefer=traverse_preference, pending_clearance=PENDING_CLEARANCE)
 
 
 oracle_vima = sweep_oracle.make_oracle(_candidates, False)  # VIMA's: the first pending goal's block
