@@ -39,7 +39,10 @@ over an object (`vimajax.control._push_approach`; CPU: the blade's lowest point 
 99.5% (5 failures, all one kind: two pending blocks parked in the lane 5 cm apart, then the inner
 one pushed into the rectangle with the blade started on the outer one), so pending blocks now end
 PENDING_CLEARANCE (6.5 cm) apart and the blade starts START_ROOM (1 cm) off every other object
-where it can (`push_start`; not yet run on a GPU).
+where it can (`push_start`; not yet run on a GPU). CPU MJX-Warp, same 1000 episodes: 99.8% (2
+failures: attempt 912 the same kind with the blocks 6.8 cm apart and the blade started 1.04 cm off
+the outer one; attempt 487 a block flung backwards at the start of a 31 cm lane push along -x,
+its start clear by 17 cm: not yet explained).
 """
 from __future__ import annotations
 
