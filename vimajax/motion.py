@@ -161,10 +161,22 @@ def clip_action(action: dict) -> tuple[dict, jnp.ndarray]:
 
 # ------------------------------------------------------------------------------------ IK plans
 def _column(cfg, xy, yaw, seed):
-  """Joint waypoints over `xy` at the `cfg.column` heights. -> (q [K, 6], ok bool [])."""
+  """Joint waypoints over `xy` at the `cfg.column` heights, solved top down, each IK seeded with
+  the last reachable waypoint above it (the first with `seed`), so that the column keeps one IK
+  branch and one 2pi representative per joint: the controllers interpolate it in joint space
+  (`_at_height`), and a push descends between its 1.5 cm and -1 cm waypoints to 5 mm. Seeding
+  every height with `seed` alone let the nearest branch change down the column when `seed` (the
+  last primitive's end) was far away: a wrist flip or a joint 2pi off between two waypoints of
+  the descent, up to 2.5 rad of joint reference in its last centimetre, and the blade whipped
+  over the blocks (every task-13 miss of the CPU MJX-Warp runs of sessions 20-21).
+  -> (q [K, 6], ok bool [])."""
   h = jnp.asarray(cfg.column, jnp.float32)
-  pos = jnp.concatenate([jnp.broadcast_to(xy, (h.shape[0], 2)), h[:, None]], -1)
-  q, ok, _, _ = jax.vmap(lambda p: ik.solve(p, yaw, seed, wrap=False))(pos)
+
+  def down(s, hk):
+    q, ok, _, _ = ik.solve(jnp.concatenate([xy, hk[None]]), yaw, s, wrap=False)
+    return jnp.where(ok, q, s), (q, ok)
+
+  _, (q, ok) = jax.lax.scan(down, jnp.asarray(seed, jnp.float32), h)
   # Heights above the reach (far corners) reuse the highest reachable waypoint.
   for k in range(h.shape[0] - 2, -1, -1):
     q = q.at[k].set(jnp.where(ok[k], q[k], q[k + 1]))
