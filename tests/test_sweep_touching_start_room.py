@@ -1,13 +1,14 @@
-"""Task 13's push start keeps room for the blade (the CPU physics run's 5 misses).
+"""Task 13's push start keeps room for the blade.
 
 On this CPU (MJX-Warp, 1000 L4 episodes, seed 7, HEAD 80efec1) the oracle failed attempts 116,
-209, 434, 571 and 621, all the same way: a block parked in the lane (target (0.37, +-Y_LANE)),
+209, 434, 571 and 621 after the same sequence: a block parked in the lane (target (0.37, +-Y_LANE)),
 then a second one pushed along its own y to 5 cm beyond it, then the inner one pushed into the
 rectangle, whose blade start (pose0 - PUSH_BACKOFF d) `push_start` put on the outer block (xy gap
--0.16 to +0.05 cm): the blade came down on it and the blocks went 2-34 m out of the workspace.
-The scene below is attempt 116's state before its step 7 (the Records: xy, yaw of slots 2-7).
-Kinematic (no physics); the push's descent tolerance (`PrimitiveConfig.push_align_tol`, 1 cm) is
-the room the blade needs. Both tests fail with the oracle of 80efec1.
+-0.16 to +0.05 cm). (The blow-ups themselves were traced later to the push-start IK column's
+branch change, fixed in `vimajax.motion._column`; the room kept here is the push's descent
+tolerance.) The scene below is attempt 116's state before its step 7 (the Records: xy, yaw of
+slots 2-7). Kinematic (no physics); the push's descent tolerance (`PrimitiveConfig.push_align_tol`,
+1 cm) is the room the blade needs. Both tests fail with the oracle of 80efec1.
 """
 import jax
 import jax.numpy as jnp

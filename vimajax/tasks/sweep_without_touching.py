@@ -36,13 +36,12 @@ Whatever the oracle picks, the push primitive now makes such moves high: its app
 `PrimitiveConfig.push_transfer_clear` (8 cm) over the highest top first wherever the move passes
 over an object (`vimajax.control._push_approach`; CPU: the blade's lowest point over the block
 2.9-3.1 -> 8.0-8.5 cm; not yet run on a GPU). With that the CPU (MJX-Warp, 80efec1) measured
-99.5% (5 failures, all one kind: two pending blocks parked in the lane 5 cm apart, then the inner
-one pushed into the rectangle with the blade started on the outer one), so pending blocks now end
-PENDING_CLEARANCE (6.5 cm) apart and the blade starts START_ROOM (1 cm) off every other object
-where it can (`push_start`; not yet run on a GPU). CPU MJX-Warp, same 1000 episodes: 99.8% (2
-failures: attempt 912 the same kind with the blocks 6.8 cm apart and the blade started 1.04 cm off
-the outer one; attempt 487 a block flung backwards at the start of a 31 cm lane push along -x,
-its start clear by 17 cm: not yet explained).
+99.5% (5 failures), then 99.8% (2) with the start rules below (c579698). Traced since: all 7
+were the IK column of the push start changing branch in its last centimetre (a wrist flip or a
+joint 2pi off below 1.5 cm, seeded from the previous push's end), so the arm whipped and the
+blade came down on a block (`vimajax.motion._column`, now solved top down: CPU 100.0% on the same
+1000 episodes; not yet run on a GPU). The start rules avoided 5 of them by changing the push
+order, not by removing the cause; they are kept, as room for the blade's descent tolerance.
 """
 from __future__ import annotations
 
@@ -105,11 +104,11 @@ START_BACKOFFS = (0.04, 0.03, 0.02, 0.015, 0.01, 0.005, 0.0)
 # Deviation: the blade at its start (PUSH_BACKOFF behind pose0) keeps START_ROOM from every other
 # movable object, where a backoff allows it. The corridor test alone let the largest backoff put
 # the blade on the block behind: it keeps that block's centre out of the blade's path, not its
-# footprint clear of the blade, so the blade started 0.05 cm off it or over it (-0.16 cm). All 5
-# misses of the CPU physics run (MJX-Warp, 1000 L4 episodes, seed 7, HEAD 80efec1: attempts 116,
-# 209, 434, 571, 621) were this: two pending blocks parked in the lane 5 cm apart (the second by a
-# phase-2 push along its own y), then the inner one pushed into the rectangle with the blade
-# started on the outer one, which (and often the inner one too) went 2-34 m out of the workspace.
+# footprint clear of the blade, so the blade could start 0.05 cm off it or over it (-0.16 cm), as
+# in the 5 misses of the CPU physics run at 80efec1 (attempts 116, 209, 434, 571, 621: two pending
+# blocks parked in the lane 5 cm apart, then the inner one pushed into the rectangle). Those misses
+# were traced later to the push-start IK column's branch change (`vimajax.motion._column`), not to
+# this geometry; the rules stay as the room the blade's descent needs.
 # 1 cm is the push's descent tolerance (`PrimitiveConfig.push_align_tol`); the blade also stays
 # OWN_ROOM off the block it pushes (a smaller backoff brings it nearer). Pending blocks also end
 # PENDING_CLEARANCE apart, so that such a start exists (5 cm left 1-1.5 cm between two blocks for
