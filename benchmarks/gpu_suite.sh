@@ -138,6 +138,18 @@ pack() {
     && find . -type f -size -3M -print0 | tar -czf "$OUT/artifacts.tar.gz" --null -T -) 2>/dev/null
 }
 
+# Warp compiles its kernels at their first launch (inside the first rollout), which took the
+# task-13 oracles' first batch past 148 s on a fresh H200 and 21.9 s with the cache kept (session
+# 22). The kernels are per sm arch and Warp version, so a cache from one sm_90 machine (H100 or
+# H200) serves the next: carry cache/warp_kernels.tar.gz (fetched from $OUT) to seed it.
+if [ -f cache/warp_kernels.tar.gz ] && [ ! -d ~/.cache/warp ]; then
+  mkdir -p ~/.cache/warp && tar -xzf cache/warp_kernels.tar.gz -C ~/.cache/warp \
+    && echo "=== warp kernel cache seeded: $(du -sm ~/.cache/warp | cut -f1) MiB" | tee -a "$OUT/log.txt"
+fi
+save_warp_cache() {
+  [ -d ~/.cache/warp ] && tar -czf "$OUT/warp_kernels.tar.gz" -C ~/.cache/warp . 2>/dev/null
+}
+
 for s in "$@"; do
   if ! declare -F "stage_$s" >/dev/null; then
     echo "unknown stage $s; valid: env world worldjax prim primprobe attention model train gen oracles eval rollq" | tee -a "$OUT/log.txt"; continue
@@ -156,4 +168,5 @@ for s in "$@"; do
   # the caches a fresh machine rebuilds (could they be carried? Warp's kernels are per sm arch)
   echo "=== caches: warp $(du -sm ~/.cache/warp 2>/dev/null | cut -f1) MiB, jax $(du -sm /tmp/jax_cache 2>/dev/null | cut -f1) MiB" | tee -a "$OUT/log.txt"
   pack
+  save_warp_cache
 done
