@@ -15,10 +15,17 @@ class _Committer:
   manifest strictly in shard order: a shard written but not yet recorded when the run dies is
   debris, removed on resume (store.clean_debris)."""
 
-  def __init__(self, root, manifest, cfg, workers=None):
+  def __init__(self, root, manifest, cfg, workers=None, window=0):
     import os
     self.root, self.manifest, self.cfg = root, manifest, cfg
     self.workers = workers or max(1, min(16, (os.cpu_count() or 2) - 1))
+    # shards that may be pending when `submit` returns: 2 x workers, plus `window` (the shards of
+    # one source call), so that one call's shards are written while the next call runs. With only
+    # 2 x workers (30 shards of 32 at 15 writers) the generator waited for nearly all of a
+    # 16,384-episode call's writing before it could start the next one (session 22, H200, RGB
+    # stored: 40.4 of 130.7 s). Pending shards hold references into source batches that `_run`
+    # holds anyway until they are written, so the window keeps at most one more batch alive.
+    self.keep = 2 * self.workers - 1 + max(0, window)
     self.pool = concurrent.futures.ThreadPoolExecutor(self.workers, thread_name_prefix="commit")
     self.pending = collections.deque()
     self.buffers = threading.local()  # per writer thread: the arrays of its last shard
@@ -58,7 +65,7 @@ class _Committer:
 
   def submit(self, s, refs, counts, state):
     t0 = time.perf_counter()
-    self._record_ready(keep=2 * self.workers - 1)  # bounds memory: at most 2 x workers in flight
+    self._record_ready(keep=self.keep)  # bounds memory: see __init__
     self.wait_s += time.perf_counter() - t0
     self.pending.append((self.pool.submit(self._write, s, refs), counts, state))
 

@@ -62,7 +62,7 @@ def _run(root, manifest, plan, src, cfg, partition, seed, capacity, progress, lo
   bar = tqdm(total=plan.total, initial=committed, unit="ep", disable=not progress,
              desc="vimajax.gen", dynamic_ncols=True, file=sys.stderr)
 
-  committer = _Committer(root, manifest, cfg, writers)
+  committer = _Committer(root, manifest, cfg, writers, window=math.ceil(capacity / plan.shard_size))
   gen_s, tried_run = 0.0, 0
 
   def postfix():
