@@ -26,6 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vimajax.host_buffers import HostBuffers
+
 VIEWS = ("front", "top")
 VIEW_BATCH = 256  # images per lax.map step of the device object views (bounds their memory)
 SPLIT_ENV = "VIMAJAX_RENDER_SPLIT"  # "1": time rendering and object views apart (WarpItems)
@@ -74,6 +76,7 @@ class WarpItems:
     self.last_render_s = 0.0
     self.last_parts = {}
     self.split = os.environ.get(SPLIT_ENV, "") not in ("", "0")
+    self._host = HostBuffers()  # the outputs' host arrays, reused once no batch holds them
 
   def close(self):
     pass
@@ -117,14 +120,16 @@ class WarpItems:
     t0 = time.perf_counter()
     M, V, S = len(items), len(VIEWS), self.cfg.max_objects
     H, W, C = self.cfg.height, self.cfg.width, self.cfg.crop
-    seg = np.zeros((M, V, H, W), np.uint8)
+    # every row below is written by one chunk's `finish`, so the reused buffers start uninitialised
+    take = self._host.take
+    seg = take((M, V, H, W), np.uint8)
     keep = [i for i, n in enumerate(need_rgb) if n]
-    rgb = np.zeros((len(keep), V, H, W, 3), np.uint8)
+    rgb = take((len(keep), V, H, W, 3), np.uint8)
     row = [-1] * M
     for r, i in enumerate(keep):
       row[i] = r
-    vw = dict(bbox=np.zeros((M, V, S, 4), np.int16), crop=np.zeros((M, V, S, C, C, 3), np.uint8),
-              mask=np.zeros((M, V, S), bool), index=np.full((M, V, S), -1, np.int8))
+    vw = dict(bbox=take((M, V, S, 4), np.int16), crop=take((M, V, S, C, C, 3), np.uint8),
+              mask=take((M, V, S), bool), index=take((M, V, S), np.int8))
     # "obs" and "scene" draw the same way; "object" hides plane and table
     # Items whose RGB is kept go first in their group, so that the chunks after them need no RGB
     # fetched from the device (a 4096-item chunk's RGB is 0.8 GB).

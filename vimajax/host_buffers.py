@@ -1,0 +1,43 @@
+"""`HostBuffers`: host arrays that a batch-producing loop reuses once nothing references them.
+
+The simulator source's renderer (`vimajax.sim_render.WarpItems`) fills ~17 GB of frame and
+segmentation arrays per 16,384-episode call (RGB stored). Fresh arrays each call pay a first-touch
+page fault per page: the copy into them ran at ~1.4 GB/s on the H200 host (12 s per call, session
+22), against ~10 GB/s into touched memory (dev CPU: 0.14-4.7 vs 9.6-10.8 GB/s per fresh / touched
+1 GiB). Reuse is safe by construction: a buffer is handed out again only when its reference count
+shows that no array (view or derived view; numpy points every view's `base` at the owner) still
+uses it, so a batch that writer threads are still reading keeps its buffers.
+"""
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+
+# references to a free buffer while `take` looks at it: the pool's list and getrefcount's argument
+_FREE_REFS = 2
+
+
+class HostBuffers:
+  """take(shape, dtype) -> an uninitialised array of that shape, a view of a pooled buffer with at
+  least as many rows (leading axis); per dtype and row shape, at most `spare` unused buffers are
+  kept."""
+
+  def __init__(self, spare: int = 2, headroom: float = 1.25):
+    self._bufs: dict[tuple, list[np.ndarray]] = {}
+    self.spare, self.headroom = spare, headroom
+    self.allocated = 0  # buffers allocated so far (reuse shows as take calls without allocation)
+
+  def take(self, shape: tuple, dtype) -> np.ndarray:
+    dtype, shape = np.dtype(dtype), tuple(int(s) for s in shape)
+    bufs = self._bufs.setdefault((dtype.str, shape[1:]), [])
+    free = [i for i in range(len(bufs)) if sys.getrefcount(bufs[i]) <= _FREE_REFS]
+    fits = [i for i in free if bufs[i].shape[0] >= shape[0]]
+    if fits:
+      return bufs[min(fits, key=lambda i: bufs[i].shape[0])][:shape[0]]
+    if len(free) >= self.spare:  # none fits: drop the largest unused one to make room
+      del bufs[max(free, key=lambda i: bufs[i].shape[0])]
+    rows = max(shape[0], int(np.ceil(shape[0] * self.headroom)))
+    bufs.append(np.empty((rows,) + shape[1:], dtype))
+    self.allocated += 1
+    return bufs[-1][:shape[0]]
