@@ -4,8 +4,8 @@ The simulator source's renderer (`vimajax.sim_render.WarpItems`) fills an estima
 frame and segmentation arrays per 16,384-episode call with RGB stored (~4.5 image pairs of 256 KB
 per episode, not counted on the device). Fresh arrays each call pay a first-touch page fault per
 page: the copy into them took 12.2 s per call on the H200 host (session 22), ~1.5 GB/s at that
-estimate, against ~10 GB/s into touched memory (dev CPU: a fresh 1 GiB array fills at 0.14-4.7
-GB/s, a touched one at 9.6-10.8). Reuse is safe by construction: a buffer is handed out again only when its reference count
+estimate. On the dev CPU (`benchmarks.host_copy`, 2.15 GB per call) the copy into fresh arrays ran
+at 0.16 GB/s on the first call and 3.4 GB/s after, into reused buffers at 6.0 GB/s. Reuse is safe by construction: a buffer is handed out again only when its reference count
 shows that no array (view or derived view; numpy points every view's `base` at the owner) still
 uses it, so a batch that writer threads are still reading keeps its buffers.
 """
