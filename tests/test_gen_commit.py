@@ -33,10 +33,10 @@ def _pending_after_submits(c, n, seconds=1.0):
 
 def test_window_lets_a_call_worth_of_shards_pend_without_waiting(tmp_path):
   c, gate, manifest = _blocked_committer(tmp_path, window=5)
-  # keep = 2 x 1 - 1 + 5 = 6: a submit waits only while more than 6 shards pend, so submits
-  # 0..6 return and the 8th waits for the blocked writer
+  # keep = max(2 x 1 - 1, 5) = 5: a submit waits only while more than 5 shards pend, so submits
+  # 0..5 return and the 7th waits for the blocked writer
   returned, th = _pending_after_submits(c, 8)
-  assert returned == 7, returned
+  assert returned == 6, returned
   assert not manifest["shards"]  # nothing written yet
   gate.set()
   th.join(5)

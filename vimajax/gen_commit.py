@@ -19,13 +19,14 @@ class _Committer:
     import os
     self.root, self.manifest, self.cfg = root, manifest, cfg
     self.workers = workers or max(1, min(16, (os.cpu_count() or 2) - 1))
-    # shards that may be pending when `submit` returns: 2 x workers, plus `window` (the shards of
-    # one source call), so that one call's shards are written while the next call runs. With only
-    # 2 x workers (30 shards of 32 at 15 writers) the generator waited for nearly all of a
-    # 16,384-episode call's writing before it could start the next one (session 22, H200, RGB
-    # stored: 40.4 of 130.7 s). Pending shards hold references into source batches that `_run`
-    # holds anyway until they are written, so the window keeps at most one more batch alive.
-    self.keep = 2 * self.workers - 1 + max(0, window)
+    # shards that may be pending when `submit` returns: `window` (the shards of one source call),
+    # at least 2 x workers - 1, so that one call's shards are written while the next call runs.
+    # With only 2 x workers (30 shards of 32 at 15 writers) the generator waited for nearly all of
+    # a 16,384-episode call's writing before it could start the next one (session 22, H200, RGB
+    # stored: 40.4 of 130.7 s). Shards are recorded in order, so once the next call's shards are
+    # submitted the earlier call's are all written: at most two calls' batches are alive, as before
+    # (`_run` holds the last batch while the next call runs).
+    self.keep = max(2 * self.workers - 1, window)
     self.pool = concurrent.futures.ThreadPoolExecutor(self.workers, thread_name_prefix="commit")
     self.pending = collections.deque()
     self.buffers = threading.local()  # per writer thread: the arrays of its last shard
