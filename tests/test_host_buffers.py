@@ -23,7 +23,7 @@ def test_reuses_a_free_buffer_and_never_one_in_use():
   assert pool.allocated == 3 and f.shape == (11, 4) and rows[0].shape == (2, 4)
 
 
-def test_keys_on_dtype_and_row_shape_and_bounds_spares():
+def test_keys_on_dtype_and_row_shape_and_drops_a_free_one_when_none_fits():
   pool = HostBuffers(spare=2)
   x = pool.take((4, 3), np.uint8)
   del x

@@ -5,9 +5,11 @@ frame and segmentation arrays per 16,384-episode call with RGB stored (~4.5 imag
 per episode, not counted on the device). Fresh arrays each call pay a first-touch page fault per
 page: the copy into them took 12.2 s per call on the H200 host (session 22), ~1.5 GB/s at that
 estimate. On the dev CPU (`benchmarks.host_copy`, 2.15 GB per call) the copy into fresh arrays ran
-at 0.16 GB/s on the first call and 3.4 GB/s after, into reused buffers at 6.0 GB/s. Reuse is safe by construction: a buffer is handed out again only when its reference count
-shows that no array (view or derived view; numpy points every view's `base` at the owner) still
-uses it, so a batch that writer threads are still reading keeps its buffers.
+at 0.16 GB/s on the first call and 3.4 GB/s after, into reused buffers at 6.0 GB/s.
+
+Reuse is safe by construction: a buffer is handed out again only when its reference count shows
+that no array (view or derived view; numpy points every view's `base` at the owner) still uses
+it, so a batch that writer threads are still reading keeps its buffers.
 """
 from __future__ import annotations
 
@@ -20,9 +22,10 @@ _FREE_REFS = 2
 
 
 class HostBuffers:
-  """take(shape, dtype) -> an uninitialised array of that shape, a view of a pooled buffer with at
-  least as many rows (leading axis); per dtype and row shape, at most `spare` unused buffers are
-  kept."""
+  """take(shape, dtype) -> an uninitialised array of that shape, a view of the smallest free pooled
+  buffer (same dtype and row shape) with at least as many rows (leading axis), else of a new one
+  with `headroom` x the rows; when none fits and `spare` or more of that kind are free, the largest
+  free one is dropped first."""
 
   def __init__(self, spare: int = 2, headroom: float = 1.25):
     self._bufs: dict[tuple, list[np.ndarray]] = {}
