@@ -7,6 +7,7 @@ import zarr
 
 from vimajax.data import pack, schema, store
 from vimajax.data.synthetic import SyntheticSource
+from vimajax.per_episode import ChunkRows
 from vimajax.sim_source import PerEpisode
 
 TASKS = ("visual_manipulation", "rotate", "rearrange", "follow_order", "sweep_without_exceeding")
@@ -31,8 +32,17 @@ def _assert_same(got, want):
     np.testing.assert_array_equal(got[name], want[name], err_msg=name)
 
 
-def _with_device_views(raw, reqs, cfg):
-  """The GPU source's form: view fields present, image and view fields as compact PerEpisode rows."""
+def _as_chunks(rows, size=3):
+  """rows as WarpItems returns them: the arrays of chunks of `size` rows, filed in reverse order."""
+  pieces = [rows[s:s + size] for s in range(0, len(rows), size)][::-1]
+  n = len(pieces)
+  chunk = np.asarray([n - 1 - i // size for i in range(len(rows))])
+  return ChunkRows(pieces, chunk, np.arange(len(rows)) % size, rows.shape[1:], rows.dtype)
+
+
+def _with_device_views(raw, reqs, cfg, chunked=False):
+  """The GPU source's form: view fields present, image and view fields as compact PerEpisode rows
+  (chunked: those rows as ChunkRows)."""
   eps = [pack.pack_episode(raw, b, r, 0, cfg) for b, r in enumerate(reqs)]
   out = dict(raw)
   frames = [int(e["num_steps"]) + 1 for e in eps]
@@ -43,6 +53,7 @@ def _with_device_views(raw, reqs, cfg):
     rows = np.concatenate([full[b, :c] for b, c in enumerate(counts)])
     starts = np.cumsum([0] + counts[:-1])
     index = [list(range(s, s + c)) for s, c in zip(starts, counts)]
+    rows = _as_chunks(rows) if chunked else rows
     out[name] = PerEpisode(rows, index, full.shape[1:], -1 if name.endswith("index") else 0)
   return out
 
@@ -65,6 +76,11 @@ def test_pack_shard_equals_stacked_pack_episode(store_rgb):
   dev_refs = [({id(raw_a): dev_a, id(raw_b): dev_b}[id(raw)], b, r, k) for raw, b, r, k in refs]
   _assert_same(pack.pack_shard(dev_refs, cfg), want)
   _assert_same(_stacked(dev_refs, cfg), want)
+  # and so does it with the rows held as the renderer's fetched chunks
+  ch_a, ch_b = (_with_device_views(raw, r, cfg, chunked=True) for raw, r in ((raw_a, reqs_a), (raw_b, reqs_b)))
+  assert isinstance(ch_a["seg"].rows, ChunkRows) and len(ch_a["seg"].rows.chunks) > 1
+  ch_refs = [({id(raw_a): ch_a, id(raw_b): ch_b}[id(raw)], b, r, k) for raw, b, r, k in refs]
+  _assert_same(pack.pack_shard(ch_refs, cfg), want)
 
 
 def test_pack_shard_overwrites_reused_arrays():

@@ -7,11 +7,14 @@ poses, mode "obs" | "scene" | "object", obj_ids int [S] for its object view). Tw
   rgb      uint8 [R, V, H, W, 3]   only the items with need_rgb (compact)
   rgb_row  list[int] [M]           row of item i in rgb, -1 where not kept
   bbox / crop / mask / index       [M, V, S, ...] object views (only when `device_views`)
+(arrays from CpuItems; from WarpItems `per_episode.ChunkRows`, which read the same by row).
 * `CpuItems`: `render.CpuRenderer` one item at a time on a private thread (its GL context lives
   there); the writer cuts the object views on the host.
 * `WarpItems`: `render.WarpRenderer` on the device, items in chunks of `num_envs` (the render
   context's world count), one compiled program per mode group, two chunks in flight (the next
-  renders while the last is fetched and copied); object views by
+  renders while the last is fetched); each output stays the arrays its chunks were fetched into
+  (no copy into one array: that copy took 12.2 s per 16,384-episode call on the H200 host in
+  session 22, mostly first-touch page faults); object views by
   `data.objects.object_views_jax` on the device (bit-identical to the host rule).
 `last_render_s` is the wall time of the last call and `last_parts` its split (for the benchmark
 profile; env VIMAJAX_RENDER_SPLIT=1 also splits WarpItems' device time into frames and views).
@@ -26,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vimajax.host_buffers import HostBuffers
+from vimajax.per_episode import ChunkRows
 
 VIEWS = ("front", "top")
 VIEW_BATCH = 256  # images per lax.map step of the device object views (bounds their memory)
@@ -76,7 +79,6 @@ class WarpItems:
     self.last_render_s = 0.0
     self.last_parts = {}
     self.split = os.environ.get(SPLIT_ENV, "") not in ("", "0")
-    self._host = HostBuffers()  # the outputs' host arrays, reused once no batch holds them
 
   def close(self):
     pass
@@ -120,16 +122,17 @@ class WarpItems:
     t0 = time.perf_counter()
     M, V, S = len(items), len(VIEWS), self.cfg.max_objects
     H, W, C = self.cfg.height, self.cfg.width, self.cfg.crop
-    # every row below is written by one chunk's `finish`, so the reused buffers start uninitialised
-    take = self._host.take
-    seg = take((M, V, H, W), np.uint8)
     keep = [i for i, n in enumerate(need_rgb) if n]
-    rgb = take((len(keep), V, H, W, 3), np.uint8)
     row = [-1] * M
     for r, i in enumerate(keep):
       row[i] = r
-    vw = dict(bbox=take((M, V, S, 4), np.int16), crop=take((M, V, S, C, C, 3), np.uint8),
-              mask=take((M, V, S), bool), index=take((M, V, S), np.int8))
+    # The outputs stay the arrays each chunk was fetched into (`ChunkRows`): item i is local row
+    # local[i] of chunk chunk[i] (rgb row r: of rgb_chunk[r]); nothing is copied into one array.
+    shapes = dict(seg=((V, H, W), np.uint8), bbox=((V, S, 4), np.int16),
+                  crop=((V, S, C, C, 3), np.uint8), mask=((V, S), bool), index=((V, S), np.int8))
+    got = {k: [] for k in shapes}
+    chunk_of, local_of = np.full(M, -1, np.int64), np.full(M, -1, np.int64)
+    rgb_got, rgb_chunk, rgb_local = [], np.full(len(keep), -1, np.int64), np.full(len(keep), -1, np.int64)
     # "obs" and "scene" draw the same way; "object" hides plane and table
     # Items whose RGB is kept go first in their group, so that the chunks after them need no RGB
     # fetched from the device (a 4096-item chunk's RGB is 0.8 GB).
@@ -142,19 +145,23 @@ class WarpItems:
       parts.update(device_render=0.0, device_views=0.0)
 
     def finish(chunk, dev, rows):
-      """Waits for a dispatched chunk, fetches it and copies it into the outputs."""
+      """Waits for a dispatched chunk, fetches it and files its arrays under the outputs."""
       t1 = time.perf_counter()
       jax.block_until_ready(dev)
       t2 = time.perf_counter()
       out = jax.device_get(dev)
       t3 = time.perf_counter()
-      m = len(chunk)
-      ch = np.asarray(chunk)
-      seg[ch] = out["seg"][:m]
-      for k in vw:
-        vw[k][ch] = out[k][:m]
+      m, c = len(chunk), len(got["seg"])
+      for k in got:
+        got[k].append(out[k])
+      chunk_of[chunk], local_of[chunk] = c, np.arange(m)
       if rows:
-        rgb[[r for _, r in rows]] = out["rgb"][[j for j, _ in rows]]
+        src, dst = np.asarray([j for j, _ in rows]), np.asarray([r for _, r in rows])
+        img = out["rgb"]
+        if 2 * len(rows) < len(img):  # a few kept: copy them out rather than hold the whole chunk
+          img, src = img[src], np.arange(len(src))
+        rgb_chunk[dst], rgb_local[dst] = len(rgb_got), src
+        rgb_got.append(img)
       t4 = time.perf_counter()
       for k, dt in zip(("device", "fetch", "copy"), (t2 - t1, t3 - t2, t4 - t3)):
         parts[k] += dt
@@ -200,7 +207,9 @@ class WarpItems:
         pending = (chunk, dev, rows)
     if pending is not None:
       finish(*pending)
-    # seconds of the last call: host prep + dispatch, waiting for the device, fetch, host copies
+    # seconds of the last call: host prep + dispatch, waiting for the device, fetch, filing ("copy":
+    # now only the few kept RGB rows of a mostly unkept chunk are copied)
     self.last_parts = parts
     self.last_render_s = time.perf_counter() - t0
-    return dict(seg=seg, rgb=rgb, rgb_row=row, **vw)
+    res = {k: ChunkRows(got[k], chunk_of, local_of, *shapes[k]) for k in got}
+    return dict(res, rgb=ChunkRows(rgb_got, rgb_chunk, rgb_local, (V, H, W, 3), np.uint8), rgb_row=row)

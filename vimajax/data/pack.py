@@ -13,6 +13,7 @@ import numpy as np
 
 from vimajax.data import objects, schema
 from vimajax.layout import SEG_FIRST_OBJECT
+from vimajax.per_episode import take_rows
 
 _PLACEHOLDER_RE = re.compile(rb"\{([^{}]+)\}")
 
@@ -166,7 +167,7 @@ def _fill_row(dst: np.ndarray, compact, b: int) -> None:
     if n > len(dst) or min(idx) < 0 or max(idx) >= len(rows):
       raise schema.SchemaError(f"field {name}: episode rows {list(idx)} out of range for "
                                f"{len(rows)} rows and {len(dst)} slots")
-    np.take(rows, idx, axis=0, out=dst[:n], mode="clip")  # in range: checked above
+    take_rows(rows, idx, dst[:n])  # in range: checked above
   dst[n:] = fill
 
 
