@@ -147,8 +147,8 @@ def bench_size(n, *, tasks, partition, backend, executor, store_rgb, budget_s, b
                      config=cfg_row)
     for k in ("source_rollout_s", "source_render_s", "source_host_s", "write_busy_s",
               "write_wait_s", "source_rollout_sample_s", "source_rollout_fetch_s",
-              "source_render_prep_s", "source_render_device_s", "source_render_fetch_s",
-              "source_render_copy_s", "source_render_device_render_s",
+              "source_render_prep_s", "source_render_dispatch_s", "source_render_device_s",
+              "source_render_fetch_s", "source_render_copy_s", "source_render_device_render_s",
               "source_render_device_views_s"):
       if k in prof:
         results.append("gen", f"profile_{k}", prof[k], "s", backend=b, num_envs=n, config=cfg_row)

@@ -140,7 +140,7 @@ class WarpItems:
               "object": [i for i, it in enumerate(items) if it[2] == "object"]}
     groups = {m: sorted(sel, key=lambda i: row[i] < 0) for m, sel in groups.items()}
     nq = self.world.m.nq
-    parts = dict(prep=0.0, device=0.0, fetch=0.0, copy=0.0)
+    parts = dict(prep=0.0, dispatch=0.0, device=0.0, fetch=0.0, copy=0.0)
     if self.split:
       parts.update(device_render=0.0, device_views=0.0)
 
@@ -197,7 +197,11 @@ class WarpItems:
           parts["device_views"] += t_v - t_r
           t += t_v - t_d  # prep: host work only
         else:
+          t_d = time.perf_counter()
+          parts["prep"] += t_d - t
           dev = self._fn(mode)(lays, qpos, at_layout, ids)
+          t = time.perf_counter()
+          parts["dispatch"] += t - t_d  # ~0 if the call returns before the device is done
         dev = {k: v for k, v in dev.items() if k != "rgb" or rows}
         for v in dev.values():
           v.copy_to_host_async()
@@ -207,7 +211,8 @@ class WarpItems:
         pending = (chunk, dev, rows)
     if pending is not None:
       finish(*pending)
-    # seconds of the last call: host prep + dispatch, waiting for the device, fetch, filing ("copy":
+    # seconds of the last call: host prep, the jitted call (dispatch), waiting for the device,
+    # fetch, filing ("copy":
     # now only the few kept RGB rows of a mostly unkept chunk are copied)
     self.last_parts = parts
     self.last_render_s = time.perf_counter() - t0
