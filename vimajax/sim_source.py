@@ -182,8 +182,7 @@ class SimSource(schema.EpisodeSource):
     self.timings["rollout"] += t1 - t0  # sampling + rollout + fetch; the parts:
     self.timings["rollout_sample"] += t_sampled - t0
     self.timings["rollout_fetch"] += t1 - t_rolled
-    per = [self._plan_one(ts, jax.tree.map(lambda x: x[b], eps), jax.tree.map(lambda x: x[b], rec))
-           for b in range(n)]
+    per = [self._plan_one(ts, ep, r) for ep, r in zip(_unstack(eps, n), _unstack(rec, n))]
     t2 = time.perf_counter()
     out = self._assemble(per, eps, qpos)
     self.timings["render"] += self.renderer.last_render_s
@@ -292,6 +291,14 @@ class SimSource(schema.EpisodeSource):
 
 
 _IMAGE_FIELDS = ("rgb", "seg", "asset_rgb", "asset_seg")
+
+
+def _unstack(tree, n: int) -> list:
+  """A host pytree with a leading batch axis -> its first n items, each the tree of x[b] views
+  (what jax.tree.map(lambda x: x[b], tree) gives, with one flatten for the batch)."""
+  leaves, treedef = jax.tree.flatten(tree)
+  rows = [list(x[:n]) for x in leaves]
+  return [jax.tree.unflatten(treedef, [r[b] for r in rows]) for b in range(n)]
 
 
 def make_episode_source(cfg: schema.DataConfig, num_envs: int, backend: str = "auto",
