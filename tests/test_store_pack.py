@@ -77,7 +77,8 @@ def test_pack_shard_equals_stacked_pack_episode(store_rgb):
   _assert_same(pack.pack_shard(dev_refs, cfg), want)
   _assert_same(_stacked(dev_refs, cfg), want)
   # and so does it with the rows held as the renderer's fetched chunks
-  ch_a, ch_b = (_with_device_views(raw, r, cfg, chunked=True) for raw, r in ((raw_a, reqs_a), (raw_b, reqs_b)))
+  ch_a = _with_device_views(raw_a, reqs_a, cfg, chunked=True)
+  ch_b = _with_device_views(raw_b, reqs_b, cfg, chunked=True)
   assert isinstance(ch_a["seg"].rows, ChunkRows) and len(ch_a["seg"].rows.chunks) > 1
   ch_refs = [({id(raw_a): ch_a, id(raw_b): ch_b}[id(raw)], b, r, k) for raw, b, r, k in refs]
   _assert_same(pack.pack_shard(ch_refs, cfg), want)

@@ -2,8 +2,9 @@
 
 The source (`vimajax.sim_source`) keeps only the frames and assets each episode uses; this view
 makes them look like the stacked, padded array the writer expects without holding it in memory.
-Moved out of `vimajax.sim_source`, which re-exports it. `ChunkRows`: compact rows kept as the chunks
-the renderer fetched them in (`vimajax.sim_render.WarpItems`), so no call copies them into one array.
+Moved out of `vimajax.sim_source`, which re-exports it. `ChunkRows`: compact rows kept as the
+chunks the renderer fetched them in (`vimajax.sim_render.WarpItems`), so no call copies them into
+one array.
 """
 from __future__ import annotations
 
@@ -19,10 +20,12 @@ class ChunkRows:
     self.chunks, self.row_shape, self.dtype = list(chunks), tuple(row_shape), np.dtype(dtype)
     self.chunk, self.local = np.asarray(chunk, np.int64), np.asarray(local, np.int64)
     if self.chunk.shape != self.local.shape or self.chunk.ndim != 1:
-      raise ValueError(f"chunk {self.chunk.shape} and local {self.local.shape} must be one equal length")
+      raise ValueError(f"chunk {self.chunk.shape} and local {self.local.shape} must be 1-D, "
+                       "of one length")
     for c in self.chunks:
       if c.dtype != self.dtype or tuple(c.shape[1:]) != self.row_shape:
-        raise ValueError(f"chunk of {c.dtype} {c.shape[1:]} != rows of {self.dtype} {self.row_shape}")
+        raise ValueError(f"chunk of {c.dtype} {c.shape[1:]} != rows of {self.dtype} "
+                         f"{self.row_shape}")
     if len(self.chunk) and (self.chunk.min() < 0 or self.chunk.max() >= len(self.chunks)):
       raise ValueError(f"chunk numbers must lie in [0, {len(self.chunks)})")
     sizes = np.asarray([len(c) for c in self.chunks], np.int64)

@@ -132,7 +132,7 @@ class WarpItems:
                   crop=((V, S, C, C, 3), np.uint8), mask=((V, S), bool), index=((V, S), np.int8))
     got = {k: [] for k in shapes}
     chunk_of, local_of = np.full(M, -1, np.int64), np.full(M, -1, np.int64)
-    rgb_got, rgb_chunk, rgb_local = [], np.full(len(keep), -1, np.int64), np.full(len(keep), -1, np.int64)
+    rgb_got, rgb_chunk, rgb_local = [], np.full(len(keep), -1, np.int64), np.full(len(keep), -1)
     # "obs" and "scene" draw the same way; "object" hides plane and table
     # Items whose RGB is kept go first in their group, so that the chunks after them need no RGB
     # fetched from the device (a 4096-item chunk's RGB is 0.8 GB).
@@ -212,9 +212,9 @@ class WarpItems:
     if pending is not None:
       finish(*pending)
     # seconds of the last call: host prep, the jitted call (dispatch), waiting for the device,
-    # fetch, filing ("copy":
-    # now only the few kept RGB rows of a mostly unkept chunk are copied)
+    # fetch, filing ("copy": only the few kept RGB rows of a mostly unkept chunk are copied now)
     self.last_parts = parts
     self.last_render_s = time.perf_counter() - t0
     res = {k: ChunkRows(got[k], chunk_of, local_of, *shapes[k]) for k in got}
-    return dict(res, rgb=ChunkRows(rgb_got, rgb_chunk, rgb_local, (V, H, W, 3), np.uint8), rgb_row=row)
+    res["rgb"] = ChunkRows(rgb_got, rgb_chunk, rgb_local, (V, H, W, 3), np.uint8)
+    return dict(res, rgb_row=row)
