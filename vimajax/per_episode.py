@@ -58,12 +58,9 @@ class ChunkRows:
     if len(c) and (c == c[0]).all():  # the usual case: one episode's rows, all of one chunk
       np.take(self.chunks[c[0]], j, axis=0, out=out[:len(c)], mode="clip")
       return
-    for n in np.unique(c):
+    for n in np.unique(c):  # rows across a chunk boundary (rare)
       at = np.flatnonzero(c == n)
-      if at[-1] - at[0] + 1 == len(at):  # consecutive slots (an episode's rows): no temporary
-        np.take(self.chunks[n], j[at], axis=0, out=out[at[0]:at[-1] + 1], mode="clip")
-      else:
-        out[at] = np.take(self.chunks[n], j[at], axis=0)
+      out[at] = np.take(self.chunks[n], j[at], axis=0)
 
   def __array__(self, dtype=None, copy=None):
     out = self[:]
