@@ -134,11 +134,13 @@ def test_pack_shard_raises_the_errors_of_pack_episode():
 
 
 def _zarr_write(root, arrays):
-  """The shard as zarr's own API writes it (the write path before the direct writer)."""
+  """The shard as zarr's own API writes it (the write path before the direct writer): small fields
+  always store their one chunk, image-sized (sharded) fields skip all-zero chunks."""
   group = zarr.open_group(str(root), mode="w", zarr_format=3)
   for field, a in arrays.items():
+    kw = store._array_kwargs(a.shape, a.dtype)
     z = group.create_array(field, shape=a.shape, dtype=a.dtype, compressors=store._compressor(a.dtype),
-                           config={"write_empty_chunks": True}, **store._array_kwargs(a.shape, a.dtype))
+                           config={"write_empty_chunks": "shards" not in kw}, **kw)
     z[...] = a
   group.attrs["num_episodes"] = int(next(iter(arrays.values())).shape[0])
 
@@ -147,24 +149,67 @@ def _files(root):
   return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-@pytest.mark.parametrize("store_rgb", [False, True])
-def test_write_shard_writes_zarrs_bytes(tmp_path, store_rgb):
-  cfg = schema.DataConfig(store_rgb=store_rgb)
-  raw, reqs = _batch(cfg, range(1), TASKS[:3])
-  arrays = pack.pack_shard([(raw, b, r, 0) for b, r in enumerate(reqs)], cfg)
+def _assert_zarrs_bytes(tmp_path, arrays, index=4):
   _zarr_write(tmp_path / "by-zarr", arrays)
   (tmp_path / "ds").mkdir()
-  entry = store.write_shard(tmp_path / "ds", 4, arrays)
-  shard = tmp_path / "ds" / store.shard_name(4)
-  assert not (tmp_path / "ds" / f".tmp-{store.shard_name(4)}").exists()
+  entry = store.write_shard(tmp_path / "ds", index, arrays)
+  shard = tmp_path / "ds" / store.shard_name(index)
+  assert not (tmp_path / "ds" / f".tmp-{store.shard_name(index)}").exists()
   want, got = _files(tmp_path / "by-zarr"), _files(shard)
   assert sorted(got) == sorted(want)
   assert [k for k in want if got[k] != want[k]] == []
-  assert entry == {"name": store.shard_name(4), "num_episodes": len(reqs),
+  assert entry == {"name": store.shard_name(index), "num_episodes": len(next(iter(arrays.values()))),
                    "checksum": store.content_checksum(arrays), "bytes": sum(map(len, got.values()))}
   group = zarr.open_group(str(shard), mode="r")
   for name, a in arrays.items():
     np.testing.assert_array_equal(group[name][...], a, err_msg=name)
+  return got
+
+
+@pytest.mark.parametrize("store_rgb", [False, True])
+def test_write_shard_writes_zarrs_bytes(tmp_path, store_rgb):
+  cfg = schema.DataConfig(store_rgb=store_rgb)
+  raw, reqs = _batch(cfg, range(2), TASKS[:3])  # 6 episodes: a Morton order that is not C order
+  arrays = pack.pack_shard([(raw, b, r, 0) for b, r in enumerate(reqs)], cfg)
+  got = _assert_zarrs_bytes(tmp_path, arrays)
+  # the unused frame and asset slots are not stored: the frame fields' files hold only the used
+  # (episode, frame) chunks, listed in the shard index; the others are marked empty
+  frames = int((arrays["num_steps"] + 1).sum())
+  key = "seg/c/" + "/".join(["0"] * arrays["seg"].ndim)
+  index = np.frombuffer(got[key][-(arrays["seg"].shape[0] * arrays["seg"].shape[1] * 16 + 4):-4], "<u8")
+  stored = (index.reshape(-1, 2)[:, 1] != np.iinfo(np.uint64).max).reshape(arrays["seg"].shape[:2])
+  used = np.arange(cfg.t_max + 1)[None] <= arrays["num_steps"][:, None]
+  assert stored.sum() == frames and (stored == used).all()
+
+
+def test_write_shard_omits_an_all_zero_field_and_stores_a_nonzero_padding_byte(tmp_path):
+  cfg = schema.DataConfig(store_rgb=True)
+  raw, reqs = _batch(cfg, range(1), TASKS[:3])
+  arrays = pack.pack_shard([(raw, b, r, 0) for b, r in enumerate(reqs)], cfg)
+  arrays["asset_rgb"][...] = 0  # no file at all, as zarr writes none
+  t = int(arrays["num_steps"][1]) + 2  # a padding frame of episode 1
+  arrays["rgb"][1, t, 0, 5, 7, 1] = 9  # is stored: not all zero
+  got = _assert_zarrs_bytes(tmp_path, arrays)
+  assert not any(k.startswith("asset_rgb/c/") for k in got)
+  before = store.content_checksum(arrays)
+  arrays["rgb"][1, t, 0, 5, 7, 1] = 0
+  assert store.content_checksum(arrays) != before
+
+
+def test_content_checksum_is_sha256_over_chunk_digests():
+  import hashlib
+  cfg = schema.DataConfig(store_rgb=False)
+  raw, reqs = _batch(cfg, range(1), TASKS[:2])
+  arrays = pack.pack_shard([(raw, b, r, 0) for b, r in enumerate(reqs)], cfg)
+  h = hashlib.sha256()
+  for name in sorted(arrays):
+    a = arrays[name]
+    h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+    chunks = store._array_kwargs(a.shape, a.dtype)["chunks"]
+    for idx in np.ndindex(*(s // c for s, c in zip(a.shape, chunks))):
+      block = a[tuple(slice(i * c, (i + 1) * c) for i, c in zip(idx, chunks))]
+      h.update(hashlib.sha256(np.ascontiguousarray(block).tobytes()).digest())
+  assert store.content_checksum(arrays) == h.hexdigest()
 
 
 def test_write_shard_checksum_of_noncontiguous_arrays(tmp_path):

@@ -10,7 +10,7 @@
 Global episode i lives in shard i // shard_size at row i % shard_size; its task is
 tasks[i % n_tasks] (the slot plan of vimajax.gen), which the reader checks against the stored
 task_id. Small fields of a shard are decoded once and cached (LRU of shards); image-sized fields
-are read one episode chunk at a time, all requested arrays concurrently.
+are read one episode at a time (its chunks), all requested arrays concurrently.
 """
 from __future__ import annotations
 

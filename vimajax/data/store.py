@@ -4,8 +4,10 @@ Layout of a dataset directory:
   manifest.json      format, schema (fields, shapes, dtypes), identity arguments, versions, and one
                      entry per committed shard (episode counts, content checksum, resume state)
   shard-00000/       a zarr v3 group: one array per field of `schema.field_specs`, leading axis =
-                     episodes of the shard; image-sized fields are chunked one episode per chunk and
-                     stored with the zarr sharding codec (one file per array), small fields as one
+                     episodes of the shard; image-sized fields are stored with the zarr sharding
+                     codec (one file per array), the RGB and segmentation images chunked one
+                     (episode, frame or asset slot) per chunk (all-zero chunks, the unused padding
+                     slots, are not stored), the crops one episode per chunk; small fields as one
                      chunk; Blosc/zstd compression
   summary.json       written when the dataset is complete
 A shard is written into `.tmp-shard-XXXXX`, renamed into place, then recorded by rewriting the
@@ -31,9 +33,12 @@ from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec, ShardingCodec, Shar
 
 from vimajax.data import schema
 
-FORMAT, FORMAT_VERSION = "vimajax.demos", 1
+# 2: RGB and segmentation chunked per (episode, slot) with empty chunks omitted, and the checksum
+# over per-chunk digests (1: one chunk per episode, sha256 over the bytes)
+FORMAT, FORMAT_VERSION = "vimajax.demos", 2
 MANIFEST, SUMMARY, LOCK = "manifest.json", "summary.json", ".lock"
-_BIG_FIELD_BYTES = 16 * 1024  # per-episode size from which a field is chunked one episode per chunk
+_BIG_FIELD_BYTES = 16 * 1024  # per-episode size from which a field is sharded (one file)
+_SLOT_CHUNK_BYTES = 64 * 1024  # per-slot size from which a sharded field is chunked per slot
 
 
 class DatasetError(RuntimeError):
@@ -47,13 +52,48 @@ def shard_name(i: int) -> str:
 # ----------------------------------------------------------------------------- shards
 
 
+def _chunk_rows(a: np.ndarray) -> np.ndarray:
+  """The chunks of a field as rows of bytes [num_chunks, chunk_bytes], chunk grid in C order (the
+  chunking of `_array_kwargs`: one (episode, frame or asset slot) per chunk for image-sized fields,
+  one chunk for the others). A view when `a` is C-contiguous."""
+  chunks = _array_kwargs(a.shape, a.dtype)["chunks"]
+  per_chunk = int(np.prod(chunks, dtype=np.int64))
+  flat = np.ascontiguousarray(a).reshape(-1).view(np.uint8)
+  return flat.reshape(a.size // max(per_chunk, 1) if a.size else 0, per_chunk * a.dtype.itemsize)
+
+
+def _nonzero_rows(rows: np.ndarray) -> np.ndarray:
+  """bool [num_chunks]: the chunk holds a nonzero byte (all-zero chunks, the padding of frames and
+  assets an episode does not use, are not stored: zarr reads them as the fill value 0)."""
+  if rows.shape[1] % 8 == 0:
+    return rows.view(np.uint64).any(axis=1)
+  return rows.any(axis=1)
+
+
+@functools.lru_cache(maxsize=64)
+def _zero_digest(num_bytes: int) -> bytes:
+  return hashlib.sha256(bytes(num_bytes)).digest()
+
+
+def _chunk_digest(row: np.ndarray, nonzero: bool) -> bytes:
+  return hashlib.sha256(memoryview(row)).digest() if nonzero else _zero_digest(row.shape[0])
+
+
+def _field_header(name: str, a: np.ndarray) -> bytes:
+  return f"{name}|{a.dtype.str}|{a.shape}|".encode()
+
+
 def content_checksum(arrays: dict[str, np.ndarray]) -> str:
-  """sha256 over the decoded contents (name, dtype, shape, bytes) in sorted field order."""
+  """sha256 over the decoded contents in sorted field order: per field its name, dtype and shape,
+  then the sha256 of each chunk's bytes in chunk-grid C order (so an all-zero padding chunk costs a
+  cached digest, not a pass of sha256 over its bytes). Independent of the compression."""
   h = hashlib.sha256()
   for name in sorted(arrays):
-    a = np.ascontiguousarray(arrays[name])
-    h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
-    h.update(memoryview(a.reshape(-1).view(np.uint8)))  # the same bytes as tobytes(), no copy
+    a = arrays[name]
+    h.update(_field_header(name, a))
+    rows = _chunk_rows(a)
+    for row, nonzero in zip(rows, _nonzero_rows(rows)):
+      h.update(_chunk_digest(row, bool(nonzero)))
   return h.hexdigest()
 
 
@@ -65,12 +105,25 @@ def _compressor(dtype: np.dtype) -> BloscCodec:
 
 
 def _array_kwargs(shape: tuple, dtype: np.dtype) -> dict:
-  """zarr create_array chunking of a field with leading episode axis."""
+  """zarr create_array chunking of a field with leading episode axis. An image-sized field is
+  sharded (one file): its chunks are one (episode, frame or asset slot) each when a slot holds at
+  least _SLOT_CHUNK_BYTES (the RGB and segmentation images), so the slots an episode leaves empty
+  are not stored, compressed or hashed; else one episode each (the crops: zarr reads a chunk in
+  ~0.25 ms on the dev CPU, more than skipping a 48 KiB slot saves). A small field is one chunk."""
   n = shape[0]
-  per_episode = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize // max(n, 1)
-  if per_episode >= _BIG_FIELD_BYTES:
-    return dict(chunks=(1,) + tuple(shape[1:]), shards=tuple(shape))
-  return dict(chunks=tuple(shape))
+  itemsize = np.dtype(dtype).itemsize
+  per_episode = int(np.prod(shape, dtype=np.int64)) * itemsize // max(n, 1)
+  if per_episode < _BIG_FIELD_BYTES:
+    return dict(chunks=tuple(shape))
+  per_slot = int(np.prod(shape[2:], dtype=np.int64)) * itemsize if len(shape) >= 3 else 0
+  lead = (1, 1) if per_slot >= _SLOT_CHUNK_BYTES else (1,)
+  return dict(chunks=lead + tuple(shape[len(lead):]), shards=tuple(shape))
+
+
+def _write_empty_chunks(shape: tuple, dtype: np.dtype) -> bool:
+  """zarr's write_empty_chunks per field: small fields always store their chunk; sharded fields
+  skip all-zero chunks (the fill value)."""
+  return "shards" not in _array_kwargs(shape, dtype)
 
 
 @functools.lru_cache(maxsize=8)
@@ -90,7 +143,8 @@ def _shard_layout(fields: tuple) -> tuple[dict[str, bytes], dict[str, tuple]]:
       # write_empty_chunks: every chunk is stored (zarr's default compares each chunk with the
       # fill value, which cost ~8x the compression; an all-zero chunk compresses to a few bytes)
       z = group.create_array(name, shape=shape, dtype=dtype, compressors=_compressor(dtype),
-                             config={"write_empty_chunks": True}, **_array_kwargs(shape, dtype))
+                             config={"write_empty_chunks": _write_empty_chunks(shape, dtype)},
+                             **_array_kwargs(shape, dtype))
       chain = z.metadata.codecs
       sharded = isinstance(chain[0], ShardingCodec)
       if sharded:
@@ -109,28 +163,48 @@ def _shard_layout(fields: tuple) -> tuple[dict[str, bytes], dict[str, tuple]]:
   return meta, codecs
 
 
-def _encode_field(a: np.ndarray, codec, sharded: bool, h) -> list:
-  """Chunk file contents (a list of byte strings) of one field; feeds `h` the field's bytes in the
-  order of content_checksum (each chunk while it is in cache)."""
+@functools.lru_cache(maxsize=16)
+def _morton_rows(chunks_per_shard: tuple) -> np.ndarray:
+  """The C-order chunk numbers of a shard in zarr's Morton order (the order of its chunk bytes)."""
+  from zarr.core.indexing import morton_order_iter
+  return np.array([np.ravel_multi_index(c, chunks_per_shard) for c in morton_order_iter(chunks_per_shard)],
+                  np.int64)
+
+
+def _encode_field(name: str, a: np.ndarray, codec, sharded: bool, h) -> list | None:
+  """Chunk file contents (a list of byte strings; None: no file, every chunk is the fill value) of
+  one field, as zarr writes them; feeds `h` the field's part of content_checksum."""
+  h.update(_field_header(name, a))
+  rows = _chunk_rows(a)
   if not sharded:
-    flat = a.reshape(-1).view(np.uint8)
-    h.update(memoryview(flat))
-    return [codec.encode(flat)]
-  parts = []
-  for i in range(a.shape[0]):  # chunks along the episode axis: Morton order = index order
-    flat = a[i].reshape(-1).view(np.uint8)
-    parts.append(codec.encode(flat))
-    h.update(memoryview(flat))
-  lengths = np.array([len(x) for x in parts], np.uint64)
-  index = np.stack([np.cumsum(lengths) - lengths, lengths], -1).astype("<u8").tobytes()
-  return parts + [index, np.array([google_crc32c.value(index)], "<u4").tobytes()]
+    h.update(_chunk_digest(rows[0], True))
+    return [codec.encode(rows[0])]
+  nonzero = _nonzero_rows(rows)
+  parts = {}
+  for r, (row, nz) in enumerate(zip(rows, nonzero)):
+    h.update(_chunk_digest(row, bool(nz)))
+    if nz:
+      parts[r] = codec.encode(row)
+  if not parts:
+    return None
+  chunks = _array_kwargs(a.shape, a.dtype)["chunks"]
+  grid = tuple(s // c for s, c in zip(a.shape, chunks))
+  index = np.full((len(rows), 2), np.iinfo(np.uint64).max, np.uint64)
+  out, start = [], 0
+  for r in _morton_rows(grid):
+    if r in parts:
+      index[r] = start, len(parts[r])
+      start += len(parts[r])
+      out.append(parts[r])
+  index = index.astype("<u8").tobytes()
+  return out + [index, np.array([google_crc32c.value(index)], "<u4").tobytes()]
 
 
 def write_shard(root: Path, index: int, arrays: dict[str, np.ndarray]) -> dict:
   """Write one shard atomically (temp dir + rename). Returns its manifest entry (sans state).
 
-  The zarr v3 layout is zarr's own (see _shard_layout); the checksum is content_checksum(arrays),
-  computed while encoding."""
+  The zarr v3 layout is zarr's own (see _shard_layout), all-zero chunks of image-sized fields
+  omitted as zarr omits them; the checksum is content_checksum(arrays), computed while encoding."""
   name = shard_name(index)
   tmp = root / f".tmp-{name}"
   shutil.rmtree(tmp, ignore_errors=True)
@@ -143,12 +217,13 @@ def write_shard(root: Path, index: int, arrays: dict[str, np.ndarray]) -> dict:
   files = dict(meta)
   h = hashlib.sha256()
   for field in sorted(arrays):
-    a = np.ascontiguousarray(arrays[field])
+    a = arrays[field]
     if a.dtype.byteorder == ">":
       raise schema.SchemaError(f"field {field}: big-endian {a.dtype} (the chunks are stored little-endian)")
-    h.update(f"{field}|{a.dtype.str}|{a.shape}|".encode())
     key, codec, sharded = codecs[field]
-    files[f"{field}/{key}"] = _encode_field(a, codec, sharded, h)
+    data = _encode_field(field, a, codec, sharded, h)
+    if data is not None:
+      files[f"{field}/{key}"] = data
   size = 0
   for rel, data in files.items():
     path = tmp / rel
@@ -199,7 +274,7 @@ def read_manifest(root: Path) -> dict:
     raise DatasetError(f"{path}: format {manifest.get('format')!r} is not {FORMAT!r}")
   if manifest.get("format_version") != FORMAT_VERSION:
     raise DatasetError(f"{path}: format_version {manifest.get('format_version')} unsupported "
-                       f"(this code reads {FORMAT_VERSION})")
+                       f"(this code reads {FORMAT_VERSION}); regenerate it with python -m vimajax.gen")
   return manifest
 
 
