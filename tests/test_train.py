@@ -204,6 +204,23 @@ def test_pipeline_batches_and_resumed_order(dataset):
   np.testing.assert_array_equal(b.actions[0, :len(ep["action_bins"])], ep["action_bins"])
 
 
+def test_batch_maker_first_calls_from_many_threads(dataset):
+  """grain's reader threads make a fresh BatchMaker's first batches at once: each must see the
+  dataset and the tokenizer (the dataset used to be set before the tokenizer was loaded)."""
+  import concurrent.futures
+
+  import models
+  c = tiny_config(dataset)
+  spec = ip.make_spec(c, models.get_config(**c.model.to_dict()))
+  plan = ip.BatchPlan(np.arange(8), ip.lengths_of(dataset)[:8], spec.batch_size, spec.bucket_window,
+                      spec.seed)
+  for _ in range(3):
+    maker = ip.BatchMaker(dataset, plan, spec, True)
+    with concurrent.futures.ThreadPoolExecutor(8) as pool:
+      infos = [info for _, info in pool.map(maker, range(8))]
+    assert [i["step"] for i in infos] == list(range(8))
+
+
 # ----------------------------------------------------------------------------- augmentation
 def test_close_batches_stops_workers_with_batches_in_flight(dataset):
   """A halted run's iterator (workers still making batches) closes at once, all workers gone."""

@@ -255,9 +255,9 @@ class BatchMaker:
 
   def __call__(self, step: int):
     t0 = time.perf_counter()
-    if self._ds is None:
-      self._ds = open_dataset(self.root, allow_incomplete=self.spec.allow_incomplete)
+    if self._ds is None:  # grain's reader threads call this at once: _ds is set last
       self._tok = tokenizer_for(self.spec.lm_name, self.spec.lm_path)
+      self._ds = open_dataset(self.root, allow_incomplete=self.spec.allow_incomplete)
     sp = self.spec
     fields = list(BASE_FIELDS) + (list(OBJECT_FIELDS) if sp.objects else []) + (
         list(FRAME_FIELDS) if sp.frames else [])

@@ -10,13 +10,16 @@
 Global episode i lives in shard i // shard_size at row i % shard_size; its task is
 tasks[i % n_tasks] (the slot plan of vimajax.gen), which the reader checks against the stored
 task_id. Small fields of a shard are decoded once and cached (LRU of shards); image-sized fields
-are read one episode at a time (its chunks), all requested arrays concurrently.
+are read one episode at a time straight from their shard files (`vimajax.data.shard_file`: the
+cached shard index, then only that episode's stored chunks), through zarr for a layout it does not
+know.
 """
 from __future__ import annotations
 
 import asyncio
 import collections
 import os
+import threading
 from pathlib import Path
 from typing import Iterable, Iterator, Sequence
 
@@ -25,6 +28,7 @@ import zarr
 from zarr.core.sync import sync
 
 from vimajax.data import schema, store
+from vimajax.data.shard_file import ShardedField, WholeField, open_field
 
 _COUNTS = ("num_steps", "num_assets", "num_pieces")
 _TRIM = {"frame": lambda n: n["num_steps"] + 1, "step": lambda n: n["num_steps"],
@@ -40,8 +44,12 @@ def _gather(arrays, index):
 class Dataset:
   """A demonstration dataset directory written by vimajax.gen (see module docstring)."""
 
-  def __init__(self, root: str | Path, cache_shards: int = 8, allow_incomplete: bool = False):
+  def __init__(self, root: str | Path, cache_shards: int = 8, allow_incomplete: bool = False,
+               direct: bool = True):
+    """direct: read the shard files directly (`vimajax.data.shard_file`) where their layout is
+    store's; False: every read goes through zarr (the same arrays, slower)."""
     self.root = Path(root)
+    self.direct = direct
     self.manifest = store.read_manifest(self.root)
     if not self.manifest["complete"] and not allow_incomplete:
       raise store.DatasetError(f"{self.root} is incomplete (generation interrupted?); rerun the same "
@@ -62,8 +70,10 @@ class Dataset:
 
   def _reset(self):
     self._pid = os.getpid()  # zarr handles are reopened after a fork (grain workers)
+    self._lock = threading.Lock()
     self._groups: dict[int, zarr.Group] = {}
     self._cache: collections.OrderedDict[int, dict] = collections.OrderedDict()
+    self._direct: collections.OrderedDict[tuple, ShardedField | WholeField | None] = collections.OrderedDict()
 
   def __len__(self) -> int:
     return self._len
@@ -81,18 +91,75 @@ class Dataset:
       self._groups[s] = zarr.open_group(str(self.root / self.shards[s]), mode="r")
     return self._groups[s]
 
+  def _field(self, s: int, field: str) -> ShardedField | WholeField | None:
+    """The direct reader of a field of shard s (None: read it through zarr). Bounded like the
+    small-field cache: a sharded one holds its shard index (~9 KB)."""
+    if os.getpid() != self._pid:
+      self._reset()
+    k = (s, field)
+    with self._lock:  # grain's reader threads share this Dataset
+      if k in self._direct:
+        self._direct.move_to_end(k)
+        return self._direct[k]
+    got = open_field(self.root / self.shards[s] / field) if self.direct else None
+    with self._lock:
+      self._direct[k] = got
+      while len(self._direct) > 8 * self._cache_shards * len(self.fields):
+        self._direct.popitem(last=False)
+    return got
+
+  def _read_big(self, s: int, rows, fields, out: dict | None = None, pos=None) -> dict:
+    """Image-sized fields of shard s at `rows`: direct reads where the layout is store's, else all
+    of a field's rows requested from zarr concurrently. Returns {field: [arrays]}, or with `out`
+    fills out[field][pos[k]] with row k (no temporaries for the direct reads) and returns {}."""
+    got, via_zarr = {}, []
+    for f in fields:
+      direct = self._field(s, f)
+      if not isinstance(direct, ShardedField):
+        via_zarr.append(f)
+      elif out is None:
+        got[f] = [direct.read(int(r)) for r in rows]
+      else:
+        for p, r in zip(pos, rows):
+          direct.read(int(r), out=out[f][p])
+    if via_zarr:
+      g = self._group(s)
+      arrays = [g[f]._async_array for f in via_zarr]
+      jobs = [a.getitem(int(r)) for a in arrays for r in rows]
+
+      async def run():
+        return await asyncio.gather(*jobs)
+      values = iter(sync(run()))
+      for f in via_zarr:
+        if out is None:
+          got[f] = [next(values) for _ in rows]
+        else:
+          for p in pos:
+            out[f][p] = next(values)
+    return got
+
   def _small_fields(self, s: int) -> dict:
     if os.getpid() != self._pid:
       self._reset()
-    if s in self._cache:
-      self._cache.move_to_end(s)
-      return self._cache[s]
-    g = self._group(s)
-    values = _gather([g[k] for k in self._small], slice(None))
-    self._cache[s] = dict(zip(self._small, values))
-    while len(self._cache) > self._cache_shards:
-      self._cache.popitem(last=False)
-    return self._cache[s]
+    with self._lock:
+      if s in self._cache:
+        self._cache.move_to_end(s)
+        return self._cache[s]
+    values = {}
+    for k in self._small:
+      direct = self._field(s, k)
+      if isinstance(direct, WholeField):
+        values[k] = direct.read_all()
+    rest = [k for k in self._small if k not in values]
+    if rest:
+      g = self._group(s)
+      values.update(zip(rest, _gather([g[k] for k in rest], slice(None))))
+    got = {k: values[k] for k in self._small}
+    with self._lock:
+      self._cache[s] = got
+      while len(self._cache) > self._cache_shards:
+        self._cache.popitem(last=False)
+    return got
 
   def episode(self, i: int, fields: Sequence[str] | None = None, trim: bool = True,
               decode: bool = True) -> dict:
@@ -113,9 +180,8 @@ class Dataset:
     if int(small["task_id"][r]) != schema.TASK_NAMES.index(self.task_of[i]):
       raise store.DatasetError(f"episode {i}: stored task_id does not match the slot plan")
     big = [f for f in fields if f not in small]
-    g = self._group(s)
-    got = dict(zip(big, _gather([g[f] for f in big], r)))
-    out = {f: small[f][r] if f in small else got[f] for f in fields}
+    got = self._read_big(s, [r], big)
+    out = {f: small[f][r] if f in small else got[f][0] for f in fields}
     if trim:
       counts = {k: int(small[k][r]) for k in _COUNTS}
       for f in fields:
@@ -130,8 +196,8 @@ class Dataset:
   def read_batch(self, indices: Sequence[int], fields: Sequence[str] | None = None) -> dict:
     """Padded episodes stacked into a batch: {field: [len(indices), ...]} (no trimming).
 
-    Every (episode, field) chunk of the batch is requested concurrently and small fields come from
-    the per-shard cache, so a batch costs less than len(indices) episode() calls.
+    Small fields come from the per-shard cache and image-sized ones are read directly from their
+    shard files (`vimajax.data.shard_file`), so a batch costs less than len(indices) episode() calls.
     """
     idx = np.asarray(indices, np.int64).reshape(-1)
     if idx.size and (idx.min() < 0 or idx.max() >= self._len):
@@ -142,27 +208,16 @@ class Dataset:
       raise KeyError(f"unknown fields {unknown}; valid: {', '.join(self.fields)}")
     shard, row = np.divmod(idx, self.shard_size)
     out = {f: np.empty((idx.size,) + self.fields[f].shape, self.fields[f].dtype) for f in fields}
-    jobs, where = [], []
     for s in np.unique(shard):
       pos = np.flatnonzero(shard == s)
       rows = row[pos]
       small = self._small_fields(int(s))
       if (small["task_id"][rows] != [schema.TASK_NAMES.index(t) for t in self.task_of[idx[pos]]]).any():
         raise store.DatasetError(f"shard {s}: stored task_id does not match the slot plan")
-      g = self._group(int(s))
       for f in fields:
         if f in small:
           out[f][pos] = small[f][rows]
-        else:
-          arr = g[f]._async_array
-          for p, r in zip(pos, rows):  # one chunk per row; integer-array selections are slow in zarr
-            jobs.append(arr.getitem(int(r)))
-            where.append((f, p))
-
-    async def run():
-      return await asyncio.gather(*jobs)
-    for (f, pos), value in zip(where, sync(run()) if jobs else []):
-      out[f][pos] = value
+      self._read_big(int(s), rows, [f for f in fields if f not in small], out=out, pos=pos)
     return out
 
   def iter_episodes(self, shuffle: bool = False, seed: int = 0, tasks: Iterable[str] | None = None,
