@@ -85,3 +85,21 @@ def test_dataset_reads_the_same_through_zarr(tmp_path):
     assert other.keys() == ep.keys()
     for k in ep:
       np.testing.assert_array_equal(other[k], ep[k], err_msg=f"{k}[{i}]")
+
+
+def test_small_fields_load_as_asked_for(tmp_path):
+  from vimajax import gen
+  out = tmp_path / "ds"
+  gen.generate(out=out, tasks=",".join(TASKS), episodes_per_task=3, num_envs=4, source="synthetic",
+               shard_size=4, progress=False)
+  ds = reader.open_dataset(out, cache_shards=1)
+  ref = reader.open_dataset(out, direct=False)
+  a = ds.episode(5, fields=["obj_bbox"], trim=False, decode=False)
+  assert set(ds._cache[1]) == {"task_id", "obj_bbox"}  # episode 5 = shard 1, row 1
+  np.testing.assert_array_equal(a["obj_bbox"], ref.episode(5, trim=False)["obj_bbox"])
+  for i in (5, 4, 0, 5):  # more fields of a cached shard, then another shard evicting it
+    got, want = ds.episode(i), ref.episode(i)
+    assert got.keys() == want.keys()
+    for k in want:
+      np.testing.assert_array_equal(got[k], want[k], err_msg=f"{k}[{i}]")
+  np.testing.assert_array_equal(ds.column("num_steps"), ref.column("num_steps"))

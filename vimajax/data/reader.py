@@ -65,6 +65,7 @@ class Dataset:
     self.task_index = {t: np.flatnonzero(self.task_of == t) for t in self.tasks}
     self.counts = {t: len(v) for t, v in self.task_index.items()}
     self._small = [k for k, s in self.fields.items() if _episode_bytes(s) < store._BIG_FIELD_BYTES]
+    self._small_set = set(self._small)
     self._cache_shards = cache_shards
     self._reset()
 
@@ -138,28 +139,37 @@ class Dataset:
             out[f][p] = next(values)
     return got
 
-  def _small_fields(self, s: int) -> dict:
+  def _small_fields(self, s: int, fields: Iterable[str] | None = None) -> dict:
+    """The small fields of shard s (all of them, or at least `fields`), decoded whole and cached
+    per shard (LRU of `cache_shards`); a shard's fields are loaded as they are first asked for."""
     if os.getpid() != self._pid:
       self._reset()
+    want = self._small if fields is None else [k for k in fields if k in self._small_set]
     with self._lock:
-      if s in self._cache:
+      have = self._cache.get(s)
+      if have is not None:
         self._cache.move_to_end(s)
-        return self._cache[s]
+        if all(k in have for k in want):
+          return have
+    have = dict(have or {})
     values = {}
-    for k in self._small:
+    for k in want:
+      if k in have:
+        continue
       direct = self._field(s, k)
       if isinstance(direct, WholeField):
         values[k] = direct.read_all()
-    rest = [k for k in self._small if k not in values]
+    rest = [k for k in want if k not in have and k not in values]
     if rest:
       g = self._group(s)
       values.update(zip(rest, _gather([g[k] for k in rest], slice(None))))
-    got = {k: values[k] for k in self._small}
+    have.update(values)
     with self._lock:
-      self._cache[s] = got
+      self._cache[s] = have
+      self._cache.move_to_end(s)
       while len(self._cache) > self._cache_shards:
         self._cache.popitem(last=False)
-    return got
+    return have
 
   def episode(self, i: int, fields: Sequence[str] | None = None, trim: bool = True,
               decode: bool = True) -> dict:
@@ -176,12 +186,13 @@ class Dataset:
     if unknown:
       raise KeyError(f"unknown fields {unknown}; valid: {', '.join(self.fields)}")
     s, r = divmod(i, self.shard_size)
-    small = self._small_fields(s)
+    need = ["task_id"] + fields + list(_COUNTS) * trim + ["prompt_bytes", "prompt_len"] * decode
+    small = self._small_fields(s, need)
     if int(small["task_id"][r]) != schema.TASK_NAMES.index(self.task_of[i]):
       raise store.DatasetError(f"episode {i}: stored task_id does not match the slot plan")
-    big = [f for f in fields if f not in small]
+    big = [f for f in fields if f not in self._small_set]
     got = self._read_big(s, [r], big)
-    out = {f: small[f][r] if f in small else got[f][0] for f in fields}
+    out = {f: small[f][r] if f in self._small_set else got[f][0] for f in fields}
     if trim:
       counts = {k: int(small[k][r]) for k in _COUNTS}
       for f in fields:
@@ -211,13 +222,13 @@ class Dataset:
     for s in np.unique(shard):
       pos = np.flatnonzero(shard == s)
       rows = row[pos]
-      small = self._small_fields(int(s))
+      small = self._small_fields(int(s), ["task_id"] + fields)
       if (small["task_id"][rows] != [schema.TASK_NAMES.index(t) for t in self.task_of[idx[pos]]]).any():
         raise store.DatasetError(f"shard {s}: stored task_id does not match the slot plan")
       for f in fields:
-        if f in small:
+        if f in self._small_set:
           out[f][pos] = small[f][rows]
-      self._read_big(int(s), rows, [f for f in fields if f not in small], out=out, pos=pos)
+      self._read_big(int(s), rows, [f for f in fields if f not in self._small_set], out=out, pos=pos)
     return out
 
   def iter_episodes(self, shuffle: bool = False, seed: int = 0, tasks: Iterable[str] | None = None,
@@ -242,7 +253,7 @@ class Dataset:
     """A small field for every episode, e.g. column('num_steps') for length bucketing."""
     if field not in self._small:
       raise KeyError(f"column() reads small fields only: {', '.join(self._small)}")
-    return np.concatenate([self._small_fields(s)[field] for s in range(len(self.shards))])
+    return np.concatenate([self._small_fields(s, [field])[field] for s in range(len(self.shards))])
 
   def verify(self) -> None:
     """Recompute every shard's content checksum against the manifest (raises on mismatch)."""
