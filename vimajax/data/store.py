@@ -53,9 +53,8 @@ def shard_name(i: int) -> str:
 
 
 def _chunk_rows(a: np.ndarray) -> np.ndarray:
-  """The chunks of a field as rows of bytes [num_chunks, chunk_bytes], chunk grid in C order (the
-  chunking of `_array_kwargs`: one (episode, frame or asset slot) per chunk for image-sized fields,
-  one chunk for the others). A view when `a` is C-contiguous."""
+  """The chunks of a field (the chunking of `_array_kwargs`) as rows of bytes [num_chunks,
+  chunk_bytes], chunk grid in C order. A view when `a` is C-contiguous."""
   chunks = _array_kwargs(a.shape, a.dtype)["chunks"]
   per_chunk = int(np.prod(chunks, dtype=np.int64))
   flat = np.ascontiguousarray(a).reshape(-1).view(np.uint8)
@@ -140,8 +139,9 @@ def _shard_layout(fields: tuple) -> tuple[dict[str, bytes], dict[str, tuple]]:
     group = zarr.open_group(str(tmp), mode="w", zarr_format=3)
     codecs = {}
     for name, shape, dtype in fields:
-      # write_empty_chunks: every chunk is stored (zarr's default compares each chunk with the
-      # fill value, which cost ~8x the compression; an all-zero chunk compresses to a few bytes)
+      # write_empty_chunks: a small field's one chunk is always stored; a sharded field's all-zero
+      # chunks are not (write_shard finds them with one vectorised test per field; zarr's own
+      # per-chunk comparison with the fill value cost ~8x the compression)
       z = group.create_array(name, shape=shape, dtype=dtype, compressors=_compressor(dtype),
                              config={"write_empty_chunks": _write_empty_chunks(shape, dtype)},
                              **_array_kwargs(shape, dtype))
