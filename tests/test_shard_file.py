@@ -103,3 +103,18 @@ def test_small_fields_load_as_asked_for(tmp_path):
     for k in want:
       np.testing.assert_array_equal(got[k], want[k], err_msg=f"{k}[{i}]")
   np.testing.assert_array_equal(ds.column("num_steps"), ref.column("num_steps"))
+
+
+def test_a_format_1_dataset_is_refused_with_what_to_do(tmp_path):
+  import json
+  from vimajax import gen
+  out = tmp_path / "ds"
+  gen.generate(out=out, tasks="rotate", episodes_per_task=1, num_envs=2, source="synthetic",
+               progress=False)
+  manifest = json.loads((out / store.MANIFEST).read_text())
+  (out / store.MANIFEST).write_text(json.dumps({**manifest, "format_version": 1}))
+  for run in (lambda: reader.open_dataset(out),
+              lambda: gen.generate(out=out, tasks="rotate", episodes_per_task=1, num_envs=2,
+                                   source="synthetic", progress=False)):
+    with pytest.raises(store.DatasetError, match="format_version 1 unsupported .*reads 2.*another --out"):
+      run()

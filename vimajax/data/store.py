@@ -274,7 +274,8 @@ def read_manifest(root: Path) -> dict:
     raise DatasetError(f"{path}: format {manifest.get('format')!r} is not {FORMAT!r}")
   if manifest.get("format_version") != FORMAT_VERSION:
     raise DatasetError(f"{path}: format_version {manifest.get('format_version')} unsupported "
-                       f"(this code reads {FORMAT_VERSION}); regenerate it with python -m vimajax.gen")
+                       f"(this code reads {FORMAT_VERSION}); generate it anew: python -m "
+                       f"vimajax.gen with another --out, or after deleting {Path(root)}")
   return manifest
 
 
