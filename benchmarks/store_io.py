@@ -7,9 +7,9 @@ shard files (`vimajax.data.shard_file`) and through zarr.
 
 The episodes come from the synthetic source (`vimajax.data.synthetic`: the stored shapes, RGB
 frames stored, 1-4 steps each; its padding, ~4 frames of 17 and ~2 assets of 8 used, is like the
-simulator's). Reads are in a seeded random order, with every shard's small fields cached (`warm`)
-and with a cache of one shard (`cold`: what random access over a dataset of thousands of shards
-meets). Prints ms per episode and appends rows to benchmarks/results.csv unless --no-record.
+simulator's). Reads are in a seeded random order, with every shard cached (`warm`: small fields and shard
+indexes) and with the caches cleared before each `episode()` and before the `read_batch()` (`cold`:
+what random access over a dataset of thousands of shards meets). Prints ms per episode and appends rows to benchmarks/results.csv unless --no-record.
 """
 from __future__ import annotations
 
@@ -51,20 +51,28 @@ def write_ms(root: Path, shard_size: int, reps: int) -> tuple[float, float]:
   return 1e3 * float(np.median(packs)) / n, 1e3 * float(np.median(writes)) / n
 
 
-def read_ms(root: Path, fields, direct: bool, cache_shards: int, count: int, seed: int) -> dict:
-  """ms per episode of episode() and of read_batch() over `count` random episodes."""
-  from vimajax.data import open_dataset
-  ds = open_dataset(root, cache_shards=cache_shards, direct=direct)
+def read_ms(root: Path, fields, direct: bool, warm: bool, count: int, seed: int) -> dict:
+  """ms per episode of episode() and of read_batch() over `count` random episodes; warm: every
+  shard cached first, else the caches are cleared before each read (a shard never seen)."""
+  from vimajax.data import open_dataset, store
+  shards = len(store.read_manifest(root)["shards"])
+  ds = open_dataset(root, cache_shards=shards, direct=direct)
   idx = np.random.default_rng(seed).permutation(len(ds))[:count]
-  if cache_shards >= len(ds.shards):
-    ds.read_batch(np.arange(len(ds)), fields=fields)  # warm: every shard's small fields cached
-  t = time.perf_counter()
+  if warm:
+    ds.read_batch(np.arange(len(ds)), fields=fields)  # every shard's small fields and index
+  dt = 0.0
   for i in idx:
+    if not warm:
+      ds.clear_caches()
+    t = time.perf_counter()
     ds.episode(int(i), fields=fields, trim=False, decode=False)
-  t1 = time.perf_counter()
+    dt += time.perf_counter() - t
+  if not warm:
+    ds.clear_caches()
+  t = time.perf_counter()
   ds.read_batch(idx, fields=fields)
-  t2 = time.perf_counter()
-  return {"episode": 1e3 * (t1 - t) / len(idx), "read_batch": 1e3 * (t2 - t1) / len(idx)}
+  t_batch = time.perf_counter() - t
+  return {"episode": 1e3 * dt / len(idx), "read_batch": 1e3 * t_batch / len(idx)}
 
 
 def main(argv=None) -> int:
@@ -96,8 +104,7 @@ def main(argv=None) -> int:
     for fset, fields in (("objects", OBJECT_FIELDS), ("frames", FRAME_FIELDS)):
       for cache in ("warm", "cold"):
         for direct in (True, False):
-          ms = read_ms(root, fields, direct, n_shards if cache == "warm" else 1,
-                       min(a.reads, n_eps), seed=0)
+          ms = read_ms(root, fields, direct, cache == "warm", min(a.reads, n_eps), seed=0)
           via = "direct" if direct else "zarr"
           print(f"read {fset:7s} {cache} {via:6s}: episode() {ms['episode']:.2f}, "
                 f"read_batch() {ms['read_batch']:.2f} ms per episode")

@@ -118,3 +118,21 @@ def test_a_format_1_dataset_is_refused_with_what_to_do(tmp_path):
                                    source="synthetic", progress=False)):
     with pytest.raises(store.DatasetError, match="format_version 1 unsupported .*reads 2.*another --out"):
       run()
+
+
+def test_dataset_pickles_without_its_handles(tmp_path):
+  import copy
+  import pickle
+  from vimajax import gen
+  out = tmp_path / "ds"
+  gen.generate(out=out, tasks="rotate", episodes_per_task=2, num_envs=2, source="synthetic",
+               progress=False)
+  ds = reader.open_dataset(out)
+  want = ds.episode(1)
+  for other in (pickle.loads(pickle.dumps(ds)), copy.deepcopy(ds)):
+    assert not other._cache and not other._direct
+    got = other.episode(1)
+    for k in want:
+      np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+  ds.clear_caches()
+  assert not ds._cache and not ds._direct

@@ -70,11 +70,26 @@ class Dataset:
     self._reset()
 
   def _reset(self):
-    self._pid = os.getpid()  # zarr handles are reopened after a fork (grain workers)
+    """Fresh handles and caches (in a new process after a fork: grain workers); `_pid` is set last,
+    so a thread of the child that sees it also sees the child's own lock."""
     self._lock = threading.Lock()
     self._groups: dict[int, zarr.Group] = {}
     self._cache: collections.OrderedDict[int, dict] = collections.OrderedDict()
     self._direct: collections.OrderedDict[tuple, ShardedField | WholeField | None] = collections.OrderedDict()
+    self._pid = os.getpid()
+
+  def clear_caches(self) -> None:
+    """Forget every cached shard (small fields, shard indexes, zarr handles)."""
+    with self._lock:
+      self._reset()
+
+  def __getstate__(self):  # picklable (multiprocessing, deepcopy): without handles, caches, lock
+    skip = ("_lock", "_groups", "_cache", "_direct", "_pid")
+    return {k: v for k, v in self.__dict__.items() if k not in skip}
+
+  def __setstate__(self, state):
+    self.__dict__.update(state)
+    self._reset()
 
   def __len__(self) -> int:
     return self._len
