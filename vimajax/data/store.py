@@ -5,10 +5,9 @@ Layout of a dataset directory:
                      entry per committed shard (episode counts, content checksum, resume state)
   shard-00000/       a zarr v3 group: one array per field of `schema.field_specs`, leading axis =
                      episodes of the shard; image-sized fields are stored with the zarr sharding
-                     codec (one file per array), the RGB and segmentation images chunked one
-                     (episode, frame or asset slot) per chunk (all-zero chunks, the unused padding
-                     slots, are not stored), the crops one episode per chunk; small fields as one
-                     chunk; Blosc/zstd compression
+                     codec (one file per array), chunked one (episode, frame or asset slot) per
+                     chunk (all-zero chunks, the unused padding slots, are not stored); small
+                     fields as one chunk; Blosc/zstd compression
   summary.json       written when the dataset is complete
 A shard is written into `.tmp-shard-XXXXX`, renamed into place, then recorded by rewriting the
 manifest atomically (`os.replace`). A shard directory that the manifest does not list is debris of
@@ -33,12 +32,12 @@ from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec, ShardingCodec, Shar
 
 from vimajax.data import schema
 
-# 2: RGB and segmentation chunked per (episode, slot) with empty chunks omitted, and the checksum
-# over per-chunk digests (1: one chunk per episode, sha256 over the bytes)
+# 2: image-sized fields chunked per (episode, slot) with empty chunks omitted, and the checksum over
+# per-chunk digests (1: one chunk per episode, sha256 over the bytes)
 FORMAT, FORMAT_VERSION = "vimajax.demos", 2
 MANIFEST, SUMMARY, LOCK = "manifest.json", "summary.json", ".lock"
 _BIG_FIELD_BYTES = 16 * 1024  # per-episode size from which a field is sharded (one file)
-_SLOT_CHUNK_BYTES = 64 * 1024  # per-slot size from which a sharded field is chunked per slot
+_SLOT_CHUNK_BYTES = 16 * 1024  # per-slot size from which a sharded field is chunked per slot
 
 
 class DatasetError(RuntimeError):
@@ -105,10 +104,11 @@ def _compressor(dtype: np.dtype) -> BloscCodec:
 
 def _array_kwargs(shape: tuple, dtype: np.dtype) -> dict:
   """zarr create_array chunking of a field with leading episode axis. An image-sized field is
-  sharded (one file): its chunks are one (episode, frame or asset slot) each when a slot holds at
-  least _SLOT_CHUNK_BYTES (the RGB and segmentation images), so the slots an episode leaves empty
-  are not stored, compressed or hashed; else one episode each (the crops: zarr reads a chunk in
-  ~0.25 ms on the dev CPU, more than skipping a 48 KiB slot saves). A small field is one chunk."""
+  sharded (one file) and chunked one (episode, frame or asset slot) per chunk when a slot holds at
+  least _SLOT_CHUNK_BYTES (the images and the crops), so the slots an episode leaves empty are not
+  stored, compressed or hashed; else one episode per chunk. A small field is one chunk. (Through
+  zarr a chunk read costs ~0.25 ms on the dev CPU, so zarr reads an episode's crops in 17 + 8
+  chunks slower than in 2; vimajax.data.shard_file's direct reads cost ~20 us a chunk.)"""
   n = shape[0]
   itemsize = np.dtype(dtype).itemsize
   per_episode = int(np.prod(shape, dtype=np.int64)) * itemsize // max(n, 1)
