@@ -136,3 +136,19 @@ def test_dataset_pickles_without_its_handles(tmp_path):
       np.testing.assert_array_equal(got[k], want[k], err_msg=k)
   ds.clear_caches()
   assert not ds._cache and not ds._direct
+
+
+def test_verify_reads_directly_and_through_zarr_and_names_a_mismatch(tmp_path):
+  import json
+  from vimajax import gen
+  out = tmp_path / "ds"
+  gen.generate(out=out, tasks=",".join(TASKS), episodes_per_task=3, num_envs=4, source="synthetic",
+               shard_size=4, progress=False)
+  reader.open_dataset(out).verify()
+  reader.open_dataset(out, direct=False).verify()
+  manifest = json.loads((out / store.MANIFEST).read_text())
+  manifest["shards"][1]["checksum"] = "0" * 64
+  (out / store.MANIFEST).write_text(json.dumps(manifest))
+  for direct in (True, False):
+    with pytest.raises(store.DatasetError, match="shard-00001: checksum mismatch"):
+      reader.open_dataset(out, direct=direct).verify()

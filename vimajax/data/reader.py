@@ -273,8 +273,21 @@ class Dataset:
   def verify(self) -> None:
     """Recompute every shard's content checksum against the manifest (raises on mismatch)."""
     for s, entry in enumerate(self.manifest["shards"]):
-      g = self._group(s)
-      arrays = dict(zip(self.fields, _gather([g[k] for k in self.fields], slice(None))))
+      n = entry["num_episodes"]
+      arrays = {}
+      for k in self.fields:
+        f = self._field(s, k)
+        if isinstance(f, WholeField):
+          arrays[k] = f.read_all()
+        elif isinstance(f, ShardedField):
+          arrays[k] = np.empty((n,) + self.fields[k].shape, self.fields[k].dtype)
+          for r in range(n):
+            f.read(r, out=arrays[k][r])
+      rest = [k for k in self.fields if k not in arrays]
+      if rest:
+        g = self._group(s)
+        arrays.update(zip(rest, _gather([g[k] for k in rest], slice(None))))
+      arrays = {k: arrays[k] for k in self.fields}
       if store.content_checksum(arrays) != entry["checksum"]:
         raise store.DatasetError(f"{entry['name']}: checksum mismatch")
 
