@@ -7,9 +7,10 @@ shard files (`vimajax.data.shard_file`) and through zarr.
 
 The episodes come from the synthetic source (`vimajax.data.synthetic`: the stored shapes, RGB
 frames stored, 1-4 steps each; its padding, ~4 frames of 17 and ~2 assets of 8 used, is like the
-simulator's). Reads are in a seeded random order, with every shard cached (`warm`: small fields and shard
-indexes) and with the caches cleared before each `episode()` and before the `read_batch()` (`cold`:
-what random access over a dataset of thousands of shards meets). Prints ms per episode and appends rows to benchmarks/results.csv unless --no-record.
+simulator's). Reads are in a seeded random order, with every shard cached (`warm`: small fields and
+shard indexes) and with the caches cleared before each `episode()` and before the `read_batch()`
+(`cold`: what random access over a dataset of thousands of shards meets). Prints ms per episode and
+appends rows to benchmarks/results.csv unless --no-record.
 """
 from __future__ import annotations
 
@@ -34,7 +35,8 @@ def write_ms(root: Path, shard_size: int, reps: int) -> tuple[float, float]:
   from vimajax.data.synthetic import SyntheticSource
   cfg = schema.DataConfig()
   tasks = schema.PARTITION_TASKS["train"]
-  reqs = [schema.EpisodeRequest(tasks[i % len(tasks)], "train", i, 0) for i in range(2 * shard_size)]
+  reqs = [schema.EpisodeRequest(tasks[i % len(tasks)], "train", i, 0)
+          for i in range(2 * shard_size)]
   raw = SyntheticSource(cfg, len(reqs)).generate(reqs)
   refs = [(raw, b, r, b) for b, r in enumerate(reqs) if raw["success"][b]][:shard_size]
   arrays, packs, writes = None, [], []
@@ -100,7 +102,8 @@ def main(argv=None) -> int:
     (Path(tmp) / "w").mkdir()
     pack_ms, write_ms_ = write_ms(Path(tmp) / "w", a.shard_size, a.write_reps)
     print(f"writer: pack {pack_ms:.2f} + write {write_ms_:.2f} ms per episode")
-    rows = [("writer_pack_ms_per_episode", pack_ms, {}), ("writer_write_ms_per_episode", write_ms_, {})]
+    rows = [("writer_pack_ms_per_episode", pack_ms, {}),
+            ("writer_write_ms_per_episode", write_ms_, {})]
     for fset, fields in (("objects", OBJECT_FIELDS), ("frames", FRAME_FIELDS)):
       for cache in ("warm", "cold"):
         for direct in (True, False):

@@ -116,7 +116,8 @@ def test_a_format_1_dataset_is_refused_with_what_to_do(tmp_path):
   for run in (lambda: reader.open_dataset(out),
               lambda: gen.generate(out=out, tasks="rotate", episodes_per_task=1, num_envs=2,
                                    source="synthetic", progress=False)):
-    with pytest.raises(store.DatasetError, match="format_version 1 unsupported .*reads 2.*another --out"):
+    with pytest.raises(store.DatasetError,
+                       match="format_version 1 unsupported .*reads 2.*another --out"):
       run()
 
 

@@ -158,7 +158,8 @@ def _assert_zarrs_bytes(tmp_path, arrays, index=4):
   want, got = _files(tmp_path / "by-zarr"), _files(shard)
   assert sorted(got) == sorted(want)
   assert [k for k in want if got[k] != want[k]] == []
-  assert entry == {"name": store.shard_name(index), "num_episodes": len(next(iter(arrays.values()))),
+  n = len(next(iter(arrays.values())))
+  assert entry == {"name": store.shard_name(index), "num_episodes": n,
                    "checksum": store.content_checksum(arrays), "bytes": sum(map(len, got.values()))}
   group = zarr.open_group(str(shard), mode="r")
   for name, a in arrays.items():
@@ -176,7 +177,8 @@ def test_write_shard_writes_zarrs_bytes(tmp_path, store_rgb):
   # (episode, frame) chunks, listed in the shard index; the others are marked empty
   frames = int((arrays["num_steps"] + 1).sum())
   key = "seg/c/" + "/".join(["0"] * arrays["seg"].ndim)
-  index = np.frombuffer(got[key][-(arrays["seg"].shape[0] * arrays["seg"].shape[1] * 16 + 4):-4], "<u8")
+  slots = arrays["seg"].shape[0] * arrays["seg"].shape[1]
+  index = np.frombuffer(got[key][-(slots * 16 + 4):-4], "<u8")
   stored = (index.reshape(-1, 2)[:, 1] != np.iinfo(np.uint64).max).reshape(arrays["seg"].shape[:2])
   used = np.arange(cfg.t_max + 1)[None] <= arrays["num_steps"][:, None]
   assert stored.sum() == frames and (stored == used).all()

@@ -75,7 +75,8 @@ class Dataset:
     self._lock = threading.Lock()
     self._groups: dict[int, zarr.Group] = {}
     self._cache: collections.OrderedDict[int, dict] = collections.OrderedDict()
-    self._direct: collections.OrderedDict[tuple, ShardedField | WholeField | None] = collections.OrderedDict()
+    self._direct: collections.OrderedDict[tuple, ShardedField | WholeField | None] = (
+        collections.OrderedDict())
     self._pid = os.getpid()
 
   def clear_caches(self) -> None:
@@ -223,7 +224,8 @@ class Dataset:
     """Padded episodes stacked into a batch: {field: [len(indices), ...]} (no trimming).
 
     Small fields come from the per-shard cache and image-sized ones are read directly from their
-    shard files (`vimajax.data.shard_file`), so a batch costs less than len(indices) episode() calls.
+    shard files (`vimajax.data.shard_file`), so a batch costs less than len(indices) episode()
+    calls.
     """
     idx = np.asarray(indices, np.int64).reshape(-1)
     if idx.size and (idx.min() < 0 or idx.max() >= self._len):
@@ -243,7 +245,8 @@ class Dataset:
       for f in fields:
         if f in self._small_set:
           out[f][pos] = small[f][rows]
-      self._read_big(int(s), rows, [f for f in fields if f not in self._small_set], out=out, pos=pos)
+      big = [f for f in fields if f not in self._small_set]
+      self._read_big(int(s), rows, big, out=out, pos=pos)
     return out
 
   def iter_episodes(self, shuffle: bool = False, seed: int = 0, tasks: Iterable[str] | None = None,

@@ -40,7 +40,8 @@ def _layout(meta: dict):
     if meta["zarr_format"] != 3 or meta["node_type"] != "array" or meta.get("storage_transformers"):
       return None
     shape = tuple(meta["shape"])
-    if meta["chunk_grid"]["name"] != "regular" or tuple(meta["chunk_grid"]["configuration"]["chunk_shape"]) != shape:
+    grid = meta["chunk_grid"]
+    if grid["name"] != "regular" or tuple(grid["configuration"]["chunk_shape"]) != shape:
       return None  # one chunk (or shard) per array only
     key = meta["chunk_key_encoding"]
     if key["name"] != "default" or key.get("configuration", {}).get("separator", "/") != "/":
@@ -62,7 +63,8 @@ def _layout(meta: dict):
       return None
     chunk = tuple(cfg["chunk_shape"])
     lead = next((k for k in range(1, len(shape)) if chunk[k] == shape[k]), len(shape))
-    if len(chunk) != len(shape) or set(chunk[:lead]) != {1} or chunk[lead:] != shape[lead:] or lead > 2:
+    if (len(chunk) != len(shape) or set(chunk[:lead]) != {1} or chunk[lead:] != shape[lead:]
+        or lead > 2):
       return None  # chunks of one episode or one (episode, slot), full in the trailing axes
   except (KeyError, TypeError, ValueError):
     return None

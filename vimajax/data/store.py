@@ -167,8 +167,8 @@ def _shard_layout(fields: tuple) -> tuple[dict[str, bytes], dict[str, tuple]]:
 def _morton_rows(chunks_per_shard: tuple) -> np.ndarray:
   """The C-order chunk numbers of a shard in zarr's Morton order (the order of its chunk bytes)."""
   from zarr.core.indexing import morton_order_iter
-  return np.array([np.ravel_multi_index(c, chunks_per_shard) for c in morton_order_iter(chunks_per_shard)],
-                  np.int64)
+  order = morton_order_iter(chunks_per_shard)
+  return np.array([np.ravel_multi_index(c, chunks_per_shard) for c in order], np.int64)
 
 
 def _encode_field(name: str, a: np.ndarray, codec, sharded: bool, h) -> list | None:
