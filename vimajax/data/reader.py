@@ -35,10 +35,15 @@ _TRIM = {"frame": lambda n: n["num_steps"] + 1, "step": lambda n: n["num_steps"]
          "asset": lambda n: n["num_assets"], "piece": lambda n: n["num_pieces"]}
 
 
-def _gather(arrays, index):
+def _await_all(reads) -> list:
+  """Runs zarr's async reads (coroutines) concurrently on zarr's event loop; results in order."""
   async def run():
-    return await asyncio.gather(*[a._async_array.getitem(index) for a in arrays])
+    return await asyncio.gather(*reads)
   return sync(run())
+
+
+def _gather(arrays, index):
+  return _await_all([a._async_array.getitem(index) for a in arrays])
 
 
 class Dataset:
@@ -141,12 +146,7 @@ class Dataset:
           direct.read(int(r), out=out[f][p])
     if via_zarr:
       g = self._group(s)
-      arrays = [g[f]._async_array for f in via_zarr]
-      jobs = [a.getitem(int(r)) for a in arrays for r in rows]
-
-      async def run():
-        return await asyncio.gather(*jobs)
-      values = iter(sync(run()))
+      values = iter(_await_all([g[f]._async_array.getitem(int(r)) for f in via_zarr for r in rows]))
       for f in via_zarr:
         if out is None:
           got[f] = [next(values) for _ in rows]
