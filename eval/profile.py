@@ -135,13 +135,18 @@ def format_breakdown(level: str, b: dict) -> str:
 
 
 def probe_tick(taskset, policy, executor, observer, episodes, prompts, keys, *,
-               include_oracle_goals: bool = False, physics: bool = False, reps: int = 3) -> dict:
+               include_oracle_goals: bool = False, physics: bool = False, reps: int = 3,
+               start_lanes: int | None = None) -> dict:
   """Device time of a tick's parts on one batch [B] (B = the rollout's num_envs), each part its
   own jit of the rollout's per-env function under one vmap, as `rollout_queue` runs it: start
-  (world reset + task state + policy carry), init_carry (the carry alone: an agent's prompt
-  encoding), observe (the observer: render and object crops), act (the policy step on those
-  images) and, with physics, the executor's step (a primitive; its compile is the rollout's
-  largest). -> {part: dict(first_s, ms)}: first call (compile) seconds, then ms per call."""
+  (world reset + task state for all B slots, the policy carry for the `start_lanes` claiming
+  lanes, default all B), init_carry (the carry alone on those lanes: an agent's prompt encoding),
+  observe (the observer: render and object crops), act (the policy step on those images) and,
+  with physics, the executor's step (a primitive; its compile is the rollout's largest). The
+  act and observe parts get the lanes' carries tiled to B (their values do not change the time;
+  a 20M agent's carry for 4096 prompts at once did not fit an H100's 78 GiB, 2026-12-17).
+  -> {part: dict(first_s, ms)}: first call (compile) seconds, then ms per call."""
+  import dataclasses
   import functools
   import jax
   import jax.numpy as jnp
@@ -151,6 +156,7 @@ def probe_tick(taskset, policy, executor, observer, episodes, prompts, keys, *,
   from vimajax.tasks.base import clip_action
   ex = R.prepared_executor(taskset, executor)
   n = episodes.task_id.shape[0]
+  lanes = n if start_lanes is None else max(1, min(int(start_lanes), n))
   slots = jnp.arange(n, dtype=jnp.int32)
   res = {}
 
@@ -159,9 +165,19 @@ def probe_tick(taskset, policy, executor, observer, episodes, prompts, keys, *,
     res[name] = dict(first_s=round(first, 3), ms=round(1e3 * per, 3))
     return out
 
-  start = jax.vmap(functools.partial(R._start, taskset, policy, ex, include_oracle_goals))
+  no_carry = dataclasses.replace(policy, init_carry=lambda episode, prompt: None)
+  start_world = jax.vmap(functools.partial(R._start, taskset, no_carry, ex, include_oracle_goals))
+  init_carry = jax.vmap(policy.init_carry)
+  head = lambda t: None if t is None else jax.tree.map(lambda x: x[:lanes], t)
+  tile = jnp.arange(n) % lanes
+
+  def start(ep, pr, sl):
+    c = start_world(ep, pr, sl)
+    pc = init_carry(head(ep), head(pr))
+    return c.replace(pc=jax.tree.map(lambda x: x[tile], pc))
+
   c = put("start", start, episodes, prompts, slots)
-  put("init_carry", jax.vmap(policy.init_carry), episodes, prompts)
+  put("init_carry", init_carry, head(episodes), head(prompts))
 
   def observe(ep, cc):
     pos, quat = ex.poses(cc.es)
@@ -180,9 +196,9 @@ def probe_tick(taskset, policy, executor, observer, episodes, prompts, keys, *,
     put("physics", lambda es, ep, aa, ts: ex.execute(es, ep, aa, busy, ts,
                                                      taskset.constraint_check),
         c.es, episodes, jax.vmap(clip_action)(a), c.ts)
-  return dict(batch=int(n), reps=reps, parts=res)
+  return dict(batch=int(n), lanes=lanes, reps=reps, parts=res)
 
 
 def format_probe(p: dict) -> str:
-  return (f"tick parts on {p['batch']} envs: " + ", ".join(
+  return (f"tick parts on {p['batch']} envs ({p.get('lanes', p['batch'])} start lanes): " + ", ".join(
       f"{k} {v['ms']:.1f} ms (first {v['first_s']:.1f} s)" for k, v in p["parts"].items()))

@@ -224,10 +224,15 @@ def evaluate(levels, policy: str = "oracle", checkpoint: str | None = None, *,
       rts, factory, ex, num_envs=num_envs, queue=queue, observer=observer,
       include_oracle_goals=inc, start_lanes=start_lanes)
   # one worker samples the levels in order, each while the levels before it run (the samplers
-  # are per level: their compiles and runs hide behind the previous level's rollouts)
+  # are per level: their compiles and runs hide behind the previous level's rollouts). Not with
+  # MJX-Warp physics on a GPU: Warp captures CUDA graphs inside the rollout, and an XLA call from
+  # another thread during a capture aborts the process (H100, 2026-12-17: CUDA_ERROR_STREAM_
+  # CAPTURE_UNSUPPORTED, then Warp error 901 in capture_while); there every level is sampled first.
   with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="eval-sample") as pool:
     ahead = {lv: pool.submit(sample_level, lv, tasks, variant, episodes_per_task, num_envs, seed)
              for lv in levels}
+    if _captures_graphs(ex):
+      concurrent.futures.wait(ahead.values())
     for level in levels:
       results[level], infos[level] = run_level(
           level, factory, episodes_per_task=episodes_per_task, num_envs=num_envs,
@@ -248,12 +253,13 @@ def evaluate(levels, policy: str = "oracle", checkpoint: str | None = None, *,
     if before_probe is not None:
       before_probe(summary)
     meta["probe"] = _probe(ahead[levels[-1]].result(), rts, factory, ex, observer,
-                           prompt_builder, num_envs, inc, probe == "physics")
+                           prompt_builder, num_envs, inc, probe == "physics", start_lanes)
     log(profile.format_probe(meta["probe"]))
   return summary
 
 
-def _probe(sampled, rts, factory, executor, observer, prompt_builder, num_envs, inc, physics):
+def _probe(sampled, rts, factory, executor, observer, prompt_builder, num_envs, inc, physics,
+           start_lanes=None):
   """`profile.probe_tick` on the first num_envs episodes of a level's sample (rows padded), on
   the rollout's TaskSet (rts: the shared one; None: the level's)."""
   ts = rts if rts is not None else sampled["ts"]
@@ -266,7 +272,14 @@ def _probe(sampled, rts, factory, executor, observer, prompt_builder, num_envs, 
   ex = ro.KinematicExecutor() if executor == "kinematic" else executor
   return profile.probe_tick(ts, policy, ex, observer, batch, prompts,
                             jnp.asarray(sampled["keys"][pad]), include_oracle_goals=inc,
-                            physics=physics)
+                            physics=physics, start_lanes=start_lanes)
+
+
+def _captures_graphs(executor) -> bool:
+  """Whether rollouts on `executor` may capture CUDA graphs (MJX-Warp physics on a GPU)."""
+  world = getattr(executor, "world", None)
+  return (world is not None and world.config.impl == "warp"
+          and jax.default_backend() == "gpu")
 
 
 def _executor(name, num_envs: int, backend: str = "auto"):

@@ -167,7 +167,8 @@ def shared_runner():
 def test_tiny_oracle_protocol_run(tmp_path):
   t0 = time.time()
   s = protocol.evaluate("L1", "oracle", episodes_per_task=4, num_envs=4, out=str(tmp_path),
-                        tasks=TINY_TASKS, executor="kinematic", log=print)
+                        tasks=TINY_TASKS, executor="kinematic", log=print, probe="tick",
+                        start_lanes=3)
   wall = time.time() - t0
   print(f"tiny protocol run (2 tasks x 4 episodes, kinematic executor): {wall:.1f} s")
   cells = s["levels"]["L1"]
@@ -187,7 +188,11 @@ def test_tiny_oracle_protocol_run(tmp_path):
   assert tm["episodes"] == 8 and tm["calls"] == 2 and tm["slot_steps"] == 4 * tm["ticks"]
   assert tm["agent_steps"] == round(sum(c["mean_steps"] * c["episodes"] for c in cells.values()))
   assert tm["agent_steps"] <= tm["slot_steps"] and len(tm["ticks_per_call"]) == 2
-  assert js["meta"]["levels"]["L1"]["time"]["ticks"] == tm["ticks"] and s["meta"]["probe"] is None
+  assert js["meta"]["levels"]["L1"]["time"]["ticks"] == tm["ticks"]
+  # the tick probe: the world start on all 4 slots, the policy carry on the 3 start lanes
+  p = s["meta"]["probe"]
+  assert p["batch"] == 4 and p["lanes"] == 3 and set(p["parts"]) == {"start", "init_carry", "act"}
+  assert all(v["ms"] > 0 for v in p["parts"].values())
 
 
 def test_compile_window_counts_its_thread_only():
@@ -265,3 +270,17 @@ def test_levels_share_one_rollout_program(shared_runner):
               include_oracle_goals=True)
     own = protocol.run_level(level, factory, **kw)[0]
     assert protocol.run_level(level, factory, runner=shared_runner, **kw)[0] == own, level
+
+
+def test_levels_are_sampled_first_where_warp_captures_graphs(monkeypatch):
+  """MJX-Warp physics on a GPU captures CUDA graphs inside the rollout, and an XLA call from the
+  sampling thread during a capture aborts the process (H100, 2026-12-17): there the protocol
+  samples every level before the first rollout; elsewhere the worker samples ahead."""
+  import types
+  world = lambda impl: types.SimpleNamespace(world=types.SimpleNamespace(
+      config=types.SimpleNamespace(impl=impl)))
+  assert not protocol._captures_graphs("kinematic")
+  monkeypatch.setattr(protocol.jax, "default_backend", lambda: "gpu")
+  assert protocol._captures_graphs(world("warp")) and not protocol._captures_graphs(world("jax"))
+  monkeypatch.setattr(protocol.jax, "default_backend", lambda: "cpu")
+  assert not protocol._captures_graphs(world("warp"))
