@@ -141,7 +141,8 @@ pack() {
 # Warp compiles its kernels at their first launch (inside the first rollout), which took the
 # task-13 oracles' first batch past 148 s on a fresh H200 and 21.9 s with the cache kept (session
 # 22). The kernels are per sm arch and Warp version, so a cache from one sm_90 machine (H100 or
-# H200) serves the next: carry cache/warp_kernels.tar.gz (fetched from $OUT) to seed it.
+# H200) serves the next: carry cache/warp_kernels.tar.gz (fetched from $OUT, or built on a CPU by
+# scripts/warp_aot.py) to seed it; each stage's end line counts the modules compiled and cached.
 if [ -f cache/warp_kernels.tar.gz ] && [ ! -d ~/.cache/warp ]; then
   mkdir -p ~/.cache/warp && tar -xzf cache/warp_kernels.tar.gz -C ~/.cache/warp \
     && echo "=== warp kernel cache seeded: $(du -sm ~/.cache/warp | cut -f1) MiB" | tee -a "$OUT/log.txt"
@@ -158,13 +159,23 @@ for s in "$@"; do
   echo "=== $s (limit ${lim}s) $(date -u +%T)" | tee -a "$OUT/log.txt"
   t0=$SECONDS; from=$(($(wc -l < "$OUT/log.txt") + 1))
   export -f "stage_$s"
-  timeout -s ABRT -k 10 "$lim" bash -c "stage_$s" 2>&1 | grep --line-buffered -v '^Module .* took' | tee -a "$OUT/log.txt"
+  # Warp's "Module <name> <hash7> load on device 'cuda:0' took X ms  (compiled|cached)" lines stay
+  # out of the log; they are counted into the stage's end line (did the carried cache hit?)
+  : > /tmp/warp_module_loads.txt
+  timeout -s ABRT -k 10 "$lim" bash -c "stage_$s" 2>&1 \
+    | awk '/^ *Module .* took / {print >> "/tmp/warp_module_loads.txt"; next} {print; fflush()}' \
+    | tee -a "$OUT/log.txt"
   rc=${PIPESTATUS[0]}
   # MJX-Warp prints each overflow once per world and step (its second line names the type): a
   # contact/constraint buffer overflow drops contacts, so count them per stage (ITERATIONS and
   # LS_ITERATIONS are the solver's iteration limits, not lost contacts)
   over=$(tail -n +"$from" "$OUT/log.txt" | grep -o 'OverflowType\.[A-Z_]*' | sort | uniq -c | tr -s ' \n' ' ')
-  echo "=== $s done rc=$rc in $((SECONDS - t0)) s; MJX-Warp overflow prints: ${over:-none}" | tee -a "$OUT/log.txt"
+  wm=$(awk '/\(compiled\)$/ {c++} /\(cached\)$/ {h++} /\(error\)$/ {e++}
+    END {printf "%d compiled, %d cached%s", c, h, e ? ", " e " errors" : ""}' /tmp/warp_module_loads.txt)
+  echo "=== $s done rc=$rc in $((SECONDS - t0)) s; MJX-Warp overflow prints: ${over:-none}; warp modules: $wm" | tee -a "$OUT/log.txt"
+  # the first modules compiled anyway (name and hash: compare with the carried cache's folders)
+  missed=$(awk '/\(compiled\)$/ {printf "%s %s, ", $2, $3}' /tmp/warp_module_loads.txt | cut -c1-600)
+  [ -n "$missed" ] && echo "=== warp modules compiled in $s: ${missed%, }" | tee -a "$OUT/log.txt"
   # the caches a fresh machine rebuilds (could they be carried? Warp's kernels are per sm arch)
   echo "=== caches: warp $(du -sm ~/.cache/warp 2>/dev/null | cut -f1) MiB, jax $(du -sm /tmp/jax_cache 2>/dev/null | cut -f1) MiB" | tee -a "$OUT/log.txt"
   pack
