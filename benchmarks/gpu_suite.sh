@@ -141,11 +141,18 @@ pack() {
 # Warp compiles its kernels at their first launch (inside the first rollout), which took the
 # task-13 oracles' first batch past 148 s on a fresh H200 and 21.9 s with the cache kept (session
 # 22). The kernels are per sm arch and Warp version, so a cache from one sm_90 machine (H100 or
-# H200) serves the next: carry cache/warp_kernels.tar.gz (fetched from $OUT, or built on a CPU by
-# scripts/warp_aot.py) to seed it; each stage's end line counts the modules compiled and cached.
-if [ -f cache/warp_kernels.tar.gz ] && [ ! -d ~/.cache/warp ]; then
-  mkdir -p ~/.cache/warp && tar -xzf cache/warp_kernels.tar.gz -C ~/.cache/warp \
-    && echo "=== warp kernel cache seeded: $(du -sm ~/.cache/warp | cut -f1) MiB" | tee -a "$OUT/log.txt"
+# H200) serves the next. Seeded from cache/warp_kernels.tar.gz where carried (fetched from $OUT,
+# or built on a CPU by scripts/warp_aot.py), else from the tracked
+# benchmarks/warp_kernels_sm90.tar.gz: the H100's own cache of session 25 (oracles, gen at 4096
+# and 512 envs, eval; warp 1.18.0, mujoco-mjx 3.17.0), without its .cu sources and LTO files
+# (1.4 MiB; with them 6.6 MiB would push the lean install's carry past 64 MiB). Each stage's end
+# line counts the modules compiled and cached; the broadphase kernels are specialised per world
+# count, so another num_envs compiles those (a few modules).
+seed=cache/warp_kernels.tar.gz
+[ -f "$seed" ] || seed=benchmarks/warp_kernels_sm90.tar.gz
+if [ -f "$seed" ] && [ ! -d ~/.cache/warp ]; then
+  mkdir -p ~/.cache/warp && tar -xzf "$seed" -C ~/.cache/warp \
+    && echo "=== warp kernel cache seeded from $seed: $(du -sm ~/.cache/warp | cut -f1) MiB" | tee -a "$OUT/log.txt"
 fi
 save_warp_cache() {
   [ -d ~/.cache/warp ] && tar -czf "$OUT/warp_kernels.tar.gz" -C ~/.cache/warp . 2>/dev/null
