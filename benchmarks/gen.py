@@ -83,7 +83,8 @@ def oracle_only_s(src, requests) -> float:
 
 
 def bench_size(n, *, tasks, partition, backend, executor, store_rgb, budget_s, batches, root,
-               record, oracle_split=False, min_task_success=0.5, seed=0, queue=None) -> dict:
+               record, oracle_split=False, min_task_success=0.5, seed=0, queue=None,
+               write_procs=0) -> dict:
   t_start = time.time()
   cfg = schema.DataConfig(store_rgb=store_rgb)
   src = gen.make_source("sim", cfg, n, backend, executor, queue)
@@ -119,7 +120,8 @@ def bench_size(n, *, tasks, partition, backend, executor, store_rgb, budget_s, b
   summ = gen.generate(out, tasks=",".join(tasks), episodes_per_task=per_task, partition=partition,
                       seed=seed, num_envs=n, backend=backend, source="sim", store_rgb=store_rgb,
                       shard_size=max(32, min(256, cap // 16)), progress=False, log=lambda *a: None,
-                      executor=executor, source_obj=src, max_seconds=max(1.0, 0.8 * left))
+                      executor=executor, source_obj=src, max_seconds=max(1.0, 0.8 * left),
+                      write_procs=write_procs)
   run = summ["this_run"]
   eps = run["committed_episodes"] / run["wall_s"]
   prof = run["profile"]
@@ -129,7 +131,8 @@ def bench_size(n, *, tasks, partition, backend, executor, store_rgb, budget_s, b
                  executor=src.executor, store_rgb=store_rgb, queue=getattr(src, "queue", 1),
                  capacity=cap,
                  per_task=per_task, complete=summ["complete"], shard_size=max(32, min(256, cap // 16)),
-                 bytes_per_episode=summ["bytes_per_episode"], writers=prof["writers"])
+                 bytes_per_episode=summ["bytes_per_episode"], writers=prof["writers"],
+                 write_procs=prof["write_procs"])
   row = dict(num_envs=n, queue=getattr(src, "queue", 1), capacity=cap, backend=src.impl,
              executor=src.executor, episodes_per_s=eps,
              committed=run["committed_episodes"], wall_s=run["wall_s"], compile_s=compile_s,
@@ -146,6 +149,7 @@ def bench_size(n, *, tasks, partition, backend, executor, store_rgb, budget_s, b
       results.append("gen", "oracle_only_batch_s", oracle_s, "s", backend=b, num_envs=n,
                      config=cfg_row)
     for k in ("source_rollout_s", "source_render_s", "source_host_s", "write_busy_s",
+              "write_pack_s", "write_store_s",
               "write_wait_s", "source_rollout_sample_s", "source_rollout_fetch_s",
               "source_render_prep_s", "source_render_dispatch_s", "source_render_device_s",
               "source_render_fetch_s", "source_render_copy_s", "source_render_device_render_s",
@@ -182,6 +186,8 @@ def main(argv=None) -> int:
                       "_device_views_s); serialises the chunk pipeline, so ep/s is lower")
   p.add_argument("--min-task-success", type=float, default=0.5,
                  help="leave out (and report) tasks below this warm-up success rate")
+  p.add_argument("--write-procs", type=int, default=0,
+                 help="worker processes that encode and write the shards (vimajax.gen --write-procs)")
   p.add_argument("--no-record", dest="record", action="store_false")
   p.add_argument("--json", default=None, help="write all measurements to this JSON file")
   a = p.parse_args(argv)
@@ -212,7 +218,8 @@ def main(argv=None) -> int:
                              budget_s=max(share, left if i == len(runs) - 1 else share),
                              batches=a.batches, root=root, record=a.record,
                              oracle_split=a.oracle_split,
-                             min_task_success=a.min_task_success, queue=q))
+                             min_task_success=a.min_task_success, queue=q,
+                             write_procs=a.write_procs))
     except Exception as e:  # noqa: BLE001 -- report and go on with the next size
       import traceback
       traceback.print_exc()

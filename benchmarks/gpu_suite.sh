@@ -96,10 +96,13 @@ stage_train() {
     ${TRAIN_DROPOUT:+--dropout "$TRAIN_DROPOUT"} ${TRAIN_ATTENTION:+--attention "$TRAIN_ATTENTION"}
 }
 
+# GEN_WRITE_PROCS=N: shards written by N worker processes from shared memory (vimajax.write_procs;
+# session 25's 15 writer threads were serialised by the GIL); /dev/shm must hold the blocks
 stage_gen() {
+  [ -n "${GEN_WRITE_PROCS:-}" ] && df -h /dev/shm | tail -1
   python3 -m benchmarks.gen --num-envs "${GEN_ENVS:-512,4096,16384}" $(qopt "${GEN_QUEUE:-}") \
     --max-seconds "${GEN_SECONDS:-420}" ${GEN_ARGS:-} \
-    --json "$ART/gen${GEN_TAG:-}.json"
+    ${GEN_WRITE_PROCS:+--write-procs "$GEN_WRITE_PROCS"} --json "$ART/gen${GEN_TAG:-}.json"
 }
 stage_oracles() {
   python3 -m benchmarks.oracles --seeds "${ORACLE_SEEDS:-1000}" --num-envs "${ORACLE_ENVS:-4096}" \

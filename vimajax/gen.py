@@ -2,7 +2,7 @@
 
   python -m vimajax.gen --num-envs 512 [--tasks all|a,b] [--episodes-per-task N] [--partition train]
       [--out DIR] [--seed S] [--backend auto|jax|warp] [--source auto|sim|synthetic] [--no-rgb]
-      [--executor auto|kinematic|physics] [--queue Q]
+      [--executor auto|kinematic|physics] [--queue Q] [--write-procs N]
 
 Backends: jax (MJX-JAX world, CPU renderer), warp (MJX-Warp world + WarpRenderer, the GPU path; it
 also runs on a CPU with warp-lang), auto (warp on a GPU, else jax).
@@ -34,7 +34,7 @@ import numpy as np
 
 from vimajax.data import schema, store
 from vimajax.data.synthetic import SyntheticSource
-from vimajax.gen_commit import _Committer  # noqa: F401
+from vimajax.gen_commit import _Committer, check_write_procs  # noqa: F401
 from vimajax.gen_loop import _Plan, _allocate, _profile, _run  # noqa: F401
 from vimajax.gen_spec import (  # noqa: F401
     BACKENDS, EXECUTORS, SOURCES, GenError, canonical_partition, resolve_tasks, valid_task_names)
@@ -99,7 +99,7 @@ def generate(out: str | Path = DEFAULT_OUT, *, tasks: str = "all", episodes_per_
              progress: bool = True, log=print, executor: str = "auto",
              source_obj: schema.EpisodeSource | None = None,
              max_seconds: float | None = None, writers: int | None = None,
-             queue: int | None = None) -> dict:
+             queue: int | None = None, write_procs: int = 0) -> dict:
   """Generate (or resume) a dataset in `out`; returns the summary dict (also in summary.json).
 
   source_obj: an already built source (benchmarks reuse its compiled programs; its name must match
@@ -107,9 +107,12 @@ def generate(out: str | Path = DEFAULT_OUT, *, tasks: str = "all", episodes_per_
   shard committed; the dataset stays incomplete (complete False) and a rerun resumes it.
   writers: threads packing and writing shards (default min(16, cores - 1)). queue: episodes per env
   slot per source call (None: the source's default); a call takes num_envs x queue requests. The
-  episodes do not depend on num_envs or queue, so a rerun may change them and still resume."""
+  episodes do not depend on num_envs or queue, so a rerun may change them and still resume.
+  write_procs: worker processes encoding and writing the packed shards (0: the writer threads;
+  `vimajax.write_procs`); the files are the same either way."""
   if episodes_per_task < 1 or num_envs < 1 or shard_size < 1 or (queue is not None and queue < 1):
     raise GenError("episodes_per_task, num_envs, shard_size and queue must be >= 1")
+  check_write_procs(write_procs)
   partition = canonical_partition(partition)
   task_list = resolve_tasks(tasks, partition)
   cfg = schema.DataConfig(store_rgb=store_rgb)
@@ -144,7 +147,7 @@ def generate(out: str | Path = DEFAULT_OUT, *, tasks: str = "all", episodes_per_
                              "resumed_at_shard": len(manifest["shards"])})
     store.write_json_atomic(root / store.MANIFEST, manifest)
     return _run(root, manifest, plan, src, cfg, partition, seed, src.capacity, progress, log,
-                max_seconds, writers)
+                max_seconds, writers, write_procs)
 
 
 def main(argv=None) -> int:
@@ -166,13 +169,15 @@ def main(argv=None) -> int:
                       "per call; 1 = lockstep batches)")
   p.add_argument("--no-rgb", dest="store_rgb", action="store_false", help="do not store RGB frames")
   p.add_argument("--shard-size", type=int, default=32, help="episodes per shard (commit unit)")
+  p.add_argument("--write-procs", type=int, default=0,
+                 help="worker processes that encode and write the shards (0: the writer threads)")
   p.add_argument("--no-progress", dest="progress", action="store_false")
   a = p.parse_args(argv)
   try:
     generate(a.out, tasks=a.tasks, episodes_per_task=a.episodes_per_task, partition=a.partition,
              seed=a.seed, num_envs=a.num_envs, backend=a.backend, source=a.source,
              store_rgb=a.store_rgb, shard_size=a.shard_size, progress=a.progress,
-             executor=a.executor, queue=a.queue)
+             executor=a.executor, queue=a.queue, write_procs=a.write_procs)
   except (GenError, store.DatasetError, schema.SchemaError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2

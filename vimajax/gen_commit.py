@@ -1,13 +1,40 @@
 """The shard writer of `vimajax.gen`: `_Committer` packs and writes shards on a pool of threads
-while generation goes on, and records them in the manifest in shard order."""
+while generation goes on, and records them in the manifest in shard order. With procs > 0 the
+threads pack into shared memory and worker processes write (`vimajax.write_procs`)."""
 from __future__ import annotations
 
 import collections
 import concurrent.futures
+import os
 import threading
 import time
+import traceback
 
-from vimajax.data import pack, store
+from vimajax import write_procs
+from vimajax.data import pack, schema, store
+from vimajax.gen_spec import GenError
+
+
+def check_write_procs(procs) -> int:
+  """procs if it is a valid number of write processes (0: the writer threads write), or GenError."""
+  top = os.cpu_count() or 1
+  if isinstance(procs, bool) or not isinstance(procs, int) or not 0 <= procs <= top:
+    raise GenError(f"--write-procs (write_procs) must be an integer in 0..{top} (0: the writer "
+                   f"threads write the shards; N: N worker processes, at most the {top} cores), "
+                   f"got {procs!r}")
+  return procs
+
+
+def _pack_into(refs, cfg, block) -> None:
+  """pack.pack_shard of refs into the views of `block` (a write_procs.SharedShard)."""
+  views = block.arrays(len(refs))
+  try:
+    if pack.pack_shard(refs, cfg, out=views) is not views:
+      raise RuntimeError("pack_shard did not fill the shared-memory views")
+  except BaseException as e:
+    # the failed frames' views of the block would keep it from being unmapped on close
+    traceback.clear_frames(e.__traceback__)
+    raise
 
 
 class _Committer:
@@ -15,9 +42,9 @@ class _Committer:
   manifest strictly in shard order: a shard written but not yet recorded when the run dies is
   debris, removed on resume (store.clean_debris)."""
 
-  def __init__(self, root, manifest, cfg, workers=None, window=0):
-    import os
+  def __init__(self, root, manifest, cfg, workers=None, window=0, procs=0):
     self.root, self.manifest, self.cfg = root, manifest, cfg
+    self.procs = check_write_procs(procs)
     self.workers = workers or max(1, min(16, (os.cpu_count() or 2) - 1))
     # shards that may be pending when `submit` returns: `window` (the shards of one source call),
     # at least 2 x workers - 1, so that one call's shards are written while the next call runs.
@@ -29,21 +56,63 @@ class _Committer:
     self.keep = max(2 * self.workers - 1, window)
     self.pool = concurrent.futures.ThreadPoolExecutor(self.workers, thread_name_prefix="commit")
     self.pending = collections.deque()
-    self.buffers = threading.local()  # per writer thread: the arrays of its last shard
-    self.busy_s = 0.0  # summed worker time packing + writing
+    self.buffers = threading.local()  # per writer thread: its last shard's arrays (or shared block)
+    self.busy_s = 0.0  # summed writer-thread time packing + writing (in a process: until done)
+    self.pack_s = 0.0  # of which packing
+    self.store_s = 0.0  # summed time in store.write_shard (on the threads or in the processes)
     self.wait_s = 0.0  # time the generator waited for the writers
+    # procs > 0: each thread's block of shared memory holds `capacity` episodes, the first shard's
+    # (shards come in order: only the run's last shard is shorter)
+    self.capacity, self.blocks, self.blocks_lock = None, [], threading.Lock()
+    self.writer_procs = write_procs.WriterProcs(procs) if procs else None
 
   def _write(self, s, refs):
+    """Pack and write shard s -> (manifest entry, seconds in all, packing, in store.write_shard)."""
     t0 = time.perf_counter()
-    # each thread refills its last shard's arrays: no fresh ~4 MB per episode to page-fault
-    arrays = pack.pack_shard(refs, self.cfg, out=getattr(self.buffers, "arrays", None))
-    self.buffers.arrays = arrays
-    entry = store.write_shard(self.root, s, arrays)
-    return entry, time.perf_counter() - t0
+    if self.writer_procs is None:
+      # each thread refills its last shard's arrays: no fresh ~4 MB per episode to page-fault
+      arrays = pack.pack_shard(refs, self.cfg, out=getattr(self.buffers, "arrays", None))
+      self.buffers.arrays = arrays
+      t1 = time.perf_counter()
+      entry = store.write_shard(self.root, s, arrays)
+      stored = time.perf_counter() - t1
+    else:
+      block = self._block(len(refs))
+      _pack_into(refs, self.cfg, block)
+      t1 = time.perf_counter()
+      entry, stored = self.writer_procs.write(self.root, s, block, len(refs))
+    t2 = time.perf_counter()
+    return entry, t2 - t0, t1 - t0, stored
+
+  def _block(self, n):
+    """This thread's block of shared memory, for at least n episodes."""
+    block = getattr(self.buffers, "block", None)
+    if block is None or block.capacity < n:
+      new = write_procs.SharedShard(schema.field_specs(self.cfg), max(n, self.capacity or 0))
+      with self.blocks_lock:
+        self.blocks.append(new)
+        if block is not None:
+          self.blocks.remove(block)
+          block.release()
+      block = self.buffers.block = new
+    return block
+
+  def _check_room(self, n):
+    """Before the first shard with procs > 0: every writer thread's block fits in shared memory."""
+    need = self.workers * write_procs.field_layout(schema.field_specs(self.cfg), n)[1]
+    free = write_procs.free_shared_bytes()
+    if free is not None and need > free:
+      raise GenError(f"--write-procs needs {need / 2**30:.2f} GiB of shared memory ({self.workers} "
+                     f"writer threads x a block of {n} episodes) but {write_procs._SHM_DIR} has "
+                     f"{free / 2**30:.2f} GiB free; use a smaller --shard-size, fewer writer "
+                     "threads, or --write-procs 0")
 
   def _record(self, fut, counts, state):
-    entry, busy = fut.result()  # re-raises a writer error
+    entry, busy, *split = fut.result()  # re-raises a writer error
     self.busy_s += busy
+    if split:
+      self.pack_s += split[0]
+      self.store_s += split[1]
     entry["counts"], entry["state"] = counts, state
     m = self.manifest
     m["shards"].append(entry)
@@ -65,6 +134,10 @@ class _Committer:
         store.write_json_atomic(self.root / store.MANIFEST, self.manifest)
 
   def submit(self, s, refs, counts, state):
+    if self.capacity is None:
+      if self.writer_procs is not None:
+        self._check_room(len(refs))
+      self.capacity = len(refs)
     t0 = time.perf_counter()
     self._record_ready(keep=self.keep)  # bounds memory: see __init__
     self.wait_s += time.perf_counter() - t0
@@ -79,4 +152,8 @@ class _Committer:
       for fut, _, _ in self.pending:
         fut.cancel()
       self.pool.shutdown(wait=True)
+      if self.writer_procs is not None:  # after the threads: no write is in flight
+        self.writer_procs.shutdown()
+      for block in self.blocks:  # (they stay listed, released)
+        block.release()
       self.wait_s += time.perf_counter() - t0

@@ -46,7 +46,7 @@ def _allocate(need, tried, succeeded, next_attempt, capacity, tasks, partition, 
 
 
 def _run(root, manifest, plan, src, cfg, partition, seed, capacity, progress, log, max_seconds=None,
-         writers=None):
+         writers=None, write_procs=0):
   from tqdm import tqdm
   tasks = plan.tasks
   last = manifest["shards"][-1]["state"] if manifest["shards"] else {}
@@ -62,7 +62,8 @@ def _run(root, manifest, plan, src, cfg, partition, seed, capacity, progress, lo
   bar = tqdm(total=plan.total, initial=committed, unit="ep", disable=not progress,
              desc="vimajax.gen", dynamic_ncols=True, file=sys.stderr)
 
-  committer = _Committer(root, manifest, cfg, writers, window=math.ceil(capacity / plan.shard_size))
+  committer = _Committer(root, manifest, cfg, writers, window=math.ceil(capacity / plan.shard_size),
+                         procs=write_procs)
   gen_s, tried_run = 0.0, 0
 
   def postfix():
@@ -151,9 +152,12 @@ def _run(root, manifest, plan, src, cfg, partition, seed, capacity, progress, lo
 
 def _profile(src, gen_s, committer) -> dict:
   """Seconds per phase of this run: source calls (and the source's own split when it keeps one),
-  summed writer-thread time (pack + zarr), and time the generator waited for the writers."""
+  summed writer-thread time (pack + zarr; of which packing, and the time in store.write_shard,
+  on the threads or in the write processes), and time the generator waited for the writers."""
   out = {"source_s": round(gen_s, 3), "write_busy_s": round(committer.busy_s, 3),
-         "write_wait_s": round(committer.wait_s, 3), "writers": committer.workers}
+         "write_pack_s": round(committer.pack_s, 3), "write_store_s": round(committer.store_s, 3),
+         "write_wait_s": round(committer.wait_s, 3), "writers": committer.workers,
+         "write_procs": committer.procs}
   for k, v in getattr(src, "timings", {}).items():
     out[f"source_{k}" + ("" if k == "batches" else "_s")] = round(v, 3)
   return out
