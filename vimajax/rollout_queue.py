@@ -23,7 +23,10 @@ lanes waits one tick. Set K near the number of episodes that end per tick (B / m
 
 Each episode's result depends only on its own request: the same step keys (`rollout.step_key`),
 the same reset, the same per-env physics as in `batched_rollout`, so the Records
-equal the lockstep ones on every executed step (tests/test_rollout_queue.py). The fields past an
+equal the lockstep ones on every executed step (tests/test_rollout_queue.py). A slot that takes a
+request also takes its reset's rows of MJX-Warp's shared contact buffer (`World.select_batch`):
+with the old rows its first control tick sensed the previous episode's last contacts
+(tests/test_queue_refill_physics.py). The fields past an
 episode's last step follow the lockstep convention (success / failure latched, poses frozen,
 acted False); the actions there are zeros (the lockstep rollout leaves garbage).
 """
@@ -46,23 +49,16 @@ def _rows(tree, idx):
   return None if tree is None else jax.tree.map(lambda x: x[idx], tree)
 
 
-def _per_env_predicate(executor):
-  """Tree-path predicate: does this exec-state leaf carry the env axis? (MJX-Warp keeps its
-  contact buffer unbatched, shared by all worlds; `primitive_stream._env_axis`.)"""
+def _select(executor, take, new, old):
+  """Per slot: the carry `new` where take [B], else `old`. The exec state goes through
+  `World.select_batch` with physics: MJX-Warp's contact buffer (one for all worlds) keeps old's
+  contacts of the other slots and takes new's of the slots that start, so a refilled episode's
+  first step does not sense the contacts of the slot's previous episode."""
   if isinstance(executor, R.PhysicsExecutor):
-    from vimajax.primitive_stream import _env_axis
-    return _env_axis(executor.world)
-  return lambda path: True
-
-
-def _select(take, new, old, per_env):
-  """Per slot: new where take [B], else old; shared (unbatched) leaves keep old's."""
-  def one(path, n, o):
-    if not per_env(path):
-      return o
-    t = take.reshape(take.shape + (1,) * (o.ndim - take.ndim))
-    return jnp.where(t, n, o)
-  return jax.tree_util.tree_map_with_path(one, new, old)
+    es = executor.world.select_batch(take, new.es, old.es)
+  else:
+    es = R._where(take, new.es, old.es)
+  return R._where(take, new.replace(es=None), old.replace(es=None)).replace(es=es)
 
 
 def claim_order(taskset: R.TaskSet, task_ids, count):
@@ -97,7 +93,6 @@ def queued_rollout(taskset: R.TaskSet, policy, executor, episodes, prompts, keys
     raise TaskError(f"start_lanes must be in 1..num_envs={b}; got {start_lanes}")
   inc, t_max = include_oracle_goals, taskset.max_steps
   check = taskset.constraint_check
-  per_env = _per_env_predicate(executor)
   slots = jnp.arange(b, dtype=jnp.int32)
   limits = jax.vmap(taskset.limit)(episodes.task_id)
   start = jax.vmap(functools.partial(R._start, taskset, policy, executor, inc))
@@ -170,7 +165,7 @@ def queued_rollout(taskset: R.TaskSet, policy, executor, episodes, prompts, keys
       pc = init_carry(_rows(episodes, lrid), _rows(prompts, lrid))
       pc = jax.tree.map(lambda o, n: o.at[lane].set(n, mode="drop"), c2.pc, pc)
       fresh = start_world(*got, slots).replace(pc=pc)
-    c3 = _select(take, fresh, c2, per_env)
+    c3 = _select(executor, take, fresh, c2)
     pf, qf = poses(fresh.es)
     row_f = jnp.where(take, new_rid, n_req)
     out = dict(out, obj_pos=out["obj_pos"].at[row_f, 0].set(pf, mode="drop"),

@@ -168,6 +168,28 @@ class World(WorldFields):
             for f in dataclasses.fields(WorldState) if f.name != "data"}
     return base.replace(data=base.data.where(take, other.data), **rest)
 
+  def select_batch(self, take: jnp.ndarray, new: WorldState, old: WorldState) -> WorldState:
+    """Per env of a BATCH [B]: `new` where take bool [B], else `old` (an env slot that starts a
+    new episode takes its fresh reset). On MJX-Warp the contact buffer, one for all worlds, is
+    merged too: old's contacts of the worlds kept, new's of the worlds taken. Keeping old's whole
+    buffer (as `merge` does) would hand a taken world the contacts of its PREVIOUS state, which
+    `contacts` reports until the next physics step: a suction tip 'touching' an object at once."""
+    warp = self.config.impl == "warp"
+    if warp:
+      from mujoco.mjx.warp.types import DATA_NON_VMAP  # the unbatched (shared) Data leaves
+
+    def one(path, n, o):
+      if warp and getattr(path[-1], "name", None) in DATA_NON_VMAP:
+        return o
+      t = take.reshape(take.shape + (1,) * (o.ndim - take.ndim))
+      return jnp.where(t, n, o)
+
+    out = jax.tree_util.tree_map_with_path(one, new, old)
+    if not warp:
+      return out
+    return out.replace(data=out.data.replace(
+        _impl=_merge_contacts(take, new.data._impl, old.data._impl)))
+
   def arm_qpos(self, state: WorldState) -> jnp.ndarray:
     """float [6]: the UR5 joint angles (shoulder_pan ... wrist_3)."""
     return state.data.qpos[self.ix.arm_qpos]
@@ -278,6 +300,27 @@ class World(WorldFields):
   def batch_step(self):
     """jit(vmap(step)) with ctrl [N, 6]; `nstep` static."""
     return jax.jit(jax.vmap(self.step, in_axes=(0, 0, None)), static_argnums=2)
+
+
+def _merge_contacts(take, new, old):
+  """MJX-Warp Data internals (`Data._impl`) of a batch: old's, with the contact buffer holding
+  old's contacts of the worlds where ~take and new's of the worlds where take (by
+  contact__worldid; each source keeps its order). The next collision pass rewrites the buffer
+  from scratch; until then only `World.contacts` reads it. take bool [B]."""
+  size = old.contact__worldid.shape[0]
+  row = jnp.arange(size)
+
+  def mine(imp, taken):  # live entries of the worlds with take == taken
+    wid = jnp.clip(imp.contact__worldid, 0, take.shape[0] - 1)
+    return (row < imp.nacon.reshape(-1)[0]) & (take[wid] == taken)
+
+  keep = jnp.concatenate([mine(old, False), mine(new, True)])
+  idx = jnp.nonzero(keep, size=size, fill_value=0)[0]
+  fields = {f.name: jnp.concatenate([getattr(old, f.name), getattr(new, f.name)])[idx]
+            for f in dataclasses.fields(old)
+            if f.name.startswith("contact__") and getattr(old, f.name).shape[:1] == (size,)}
+  nacon = jnp.minimum(jnp.sum(keep), size).astype(old.nacon.dtype).reshape(old.nacon.shape)
+  return dataclasses.replace(old, nacon=nacon, **fields)
 
 
 def _touch_matrix(entity, geom, on, n, world=None, num_worlds=1):
