@@ -2,15 +2,14 @@
 import json
 import os
 import pickle
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from gen_kill import kill_after_first_shard
 from vimajax import gen
 from vimajax.data import inspect as dinspect
 from vimajax.data import objects, open_dataset, pack, prompt_pieces, reader, schema, store
@@ -198,6 +197,19 @@ def test_other_arguments_against_existing_dir_error(small):
   assert _gen(out)["num_episodes"] == PER_TASK * len(schema.TRAIN_TASKS)  # complete: a no-op
 
 
+def test_runs_record_the_revision_and_a_resume_across_revisions_says_so(tmp_path):
+  out, said = tmp_path / "rev", []
+  _gen(out, tasks="rotate,twist", episodes_per_task=4, num_envs=2, shard_size=2, max_seconds=0)
+  manifest = store.read_manifest(out)
+  assert not manifest["complete"]
+  assert manifest["runs"][0]["revision"] == gen._revision() != ""
+  manifest["runs"][0]["revision"] = "0123abc"  # as if begun by another checkout
+  store.write_json_atomic(out / store.MANIFEST, manifest)
+  _gen(out, tasks="rotate,twist", episodes_per_task=4, num_envs=2, shard_size=2, log=said.append)
+  assert any("begun by revision(s) 0123abc" in line for line in said), said
+  assert store.read_manifest(out)["complete"]
+
+
 # ----------------------------------------------------------------------------- resume after kill -9
 
 
@@ -210,19 +222,7 @@ def _cli(out, extra=()):
 def test_resume_after_sigkill_equals_uninterrupted_run(tmp_path):
   env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
   killed = tmp_path / "killed"
-  proc = subprocess.Popen(_cli(killed), cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-  deadline, shards = time.time() + 240, 0
-  while time.time() < deadline and proc.poll() is None:
-    try:
-      shards = len(json.loads((killed / "manifest.json").read_text())["shards"])
-    except (FileNotFoundError, json.JSONDecodeError, KeyError):
-      shards = 0
-    if shards >= 1:
-      proc.send_signal(signal.SIGKILL)
-      break
-    time.sleep(0.02)
-  proc.wait(timeout=60)
-  assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:]
+  kill_after_first_shard(_cli(killed), killed, ROOT, env)
   manifest = store.read_manifest(killed)
   assert not manifest["complete"] and 1 <= len(manifest["shards"]) < 6
   with pytest.raises(store.DatasetError, match="incomplete"):

@@ -3,14 +3,13 @@ same files as the writer threads write, no jax in the workers, a worker's error 
 generator, resume after kill -9, and the argument check (synthetic source; no simulator)."""
 import json
 import os
-import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
 
+from gen_kill import kill_after_first_shard
 from vimajax import gen
 from vimajax.data import schema
 from vimajax.data.synthetic import SyntheticSource
@@ -153,22 +152,12 @@ def test_resume_after_kill_9_with_write_procs_gives_the_same_dataset(threads_ref
          "--tasks", TASKS, "--episodes-per-task", str(PER_TASK), "--shard-size", str(SHARD),
          "--num-envs", "2", "--no-progress", "--write-procs", "2"]
   env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
-  proc = subprocess.Popen(cli, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-  deadline, shards, children = time.time() + 240, 0, []
-  while time.time() < deadline and proc.poll() is None:
-    try:
-      shards = len(json.loads((killed / "manifest.json").read_text())["shards"])
-    except (FileNotFoundError, json.JSONDecodeError, KeyError):
-      shards = 0
-    if shards >= 1:
-      # the workers and the resource tracker, started from `python -m vimajax.gen` (jax imported)
-      children = _children(proc.pid)
-      maps = [_maps(p) for p in children]
-      proc.send_signal(signal.SIGKILL)
-      break
-    time.sleep(0.02)
-  proc.wait(timeout=60)
-  assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:]
+
+  def look(pid):  # the workers and the resource tracker, started from `python -m vimajax.gen` (jax imported)
+    children = _children(pid)
+    return children, [_maps(p) for p in children]
+
+  children, maps = kill_after_first_shard(cli, killed, ROOT, env, before_kill=look)
   assert any("blosc" in m for m in maps) and not any("jaxlib" in m for m in maps)
   deadline = time.time() + 60
   while time.time() < deadline and any(map(_alive, children)):

@@ -26,6 +26,7 @@ import importlib
 import importlib.util
 import json
 import platform
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -34,7 +35,8 @@ import numpy as np
 
 from vimajax.data import schema, store
 from vimajax.data.synthetic import SyntheticSource
-from vimajax.gen_commit import _Committer, check_write_procs  # noqa: F401
+from vimajax.gen_commit import (  # noqa: F401
+    _Committer, check_shared_room, check_write_procs, default_writers)
 from vimajax.gen_loop import _Plan, _allocate, _profile, _run  # noqa: F401
 from vimajax.gen_spec import (  # noqa: F401
     BACKENDS, EXECUTORS, SOURCES, GenError, canonical_partition, resolve_tasks, valid_task_names)
@@ -82,6 +84,19 @@ def _sim_factory():
   return factory, None
 
 
+def _revision() -> str:
+  """The checkout's git commit ("+dirty" with uncommitted changes), else "unknown"."""
+  here = Path(__file__).resolve().parent.parent
+  try:
+    sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
+                         timeout=10).stdout.strip()
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                           capture_output=True, text=True, timeout=10).stdout.strip()
+  except (OSError, subprocess.SubprocessError):
+    return "unknown"
+  return f"{sha}{'+dirty' if dirty else ''}" if sha else "unknown"
+
+
 def _versions() -> dict:
   import zarr
   out = {"python": platform.python_version(), "numpy": np.__version__, "zarr": zarr.__version__}
@@ -116,6 +131,8 @@ def generate(out: str | Path = DEFAULT_OUT, *, tasks: str = "all", episodes_per_
   partition = canonical_partition(partition)
   task_list = resolve_tasks(tasks, partition)
   cfg = schema.DataConfig(store_rgb=store_rgb)
+  if write_procs:  # before the source's compile, not at the first shard minutes later
+    check_shared_room(cfg, shard_size, writers or default_writers())
   if source_obj is not None and source_obj.num_envs < num_envs:
     raise GenError(f"source_obj has num_envs={source_obj.num_envs} < {num_envs}")
   src = source_obj if source_obj is not None else make_source(source, cfg, num_envs, backend,
@@ -139,10 +156,16 @@ def generate(out: str | Path = DEFAULT_OUT, *, tasks: str = "all", episodes_per_
         return json.loads((root / store.SUMMARY).read_text())
     else:
       manifest = store.new_manifest(identity, cfg, _versions())
+    revision = _revision()
+    earlier = sorted({r.get("revision", "unknown") for r in manifest["runs"]} - {revision})
+    if earlier:
+      log(f"vimajax.gen: resuming {root}, begun by revision(s) {', '.join(earlier)}, with "
+          f"{revision}: episodes from a changed generator mix with the earlier ones")
     removed = store.clean_debris(root, manifest)
     if removed:
       log(f"vimajax.gen: removed uncommitted {', '.join(removed)}")
     manifest["runs"].append({"num_envs": num_envs, "backend": backend, "capacity": src.capacity,
+                             "revision": revision,
                              "started": time.time(),
                              "resumed_at_shard": len(manifest["shards"])})
     store.write_json_atomic(root / store.MANIFEST, manifest)

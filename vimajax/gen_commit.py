@@ -37,6 +37,22 @@ def _pack_into(refs, cfg, block) -> None:
     raise
 
 
+def default_writers() -> int:
+  """Writer threads when none are asked for: one per core but one, 1..16."""
+  return max(1, min(16, (os.cpu_count() or 2) - 1))
+
+
+def check_shared_room(cfg, n: int, workers: int) -> None:
+  """GenError unless `workers` shared blocks of n episodes each (--write-procs) fit in /dev/shm."""
+  need = workers * write_procs.field_layout(schema.field_specs(cfg), n)[1]
+  free = write_procs.free_shared_bytes()
+  if free is not None and need > free:
+    raise GenError(f"--write-procs needs {need / 2**30:.2f} GiB of shared memory ({workers} "
+                   f"writer threads x a block of {n} episodes) but {write_procs._SHM_DIR} has "
+                   f"{free / 2**30:.2f} GiB free; use a smaller --shard-size, fewer writer "
+                   "threads, or --write-procs 0")
+
+
 class _Committer:
   """Packs and writes shards on a pool of threads (overlapping generation) and records them in the
   manifest strictly in shard order: a shard written but not yet recorded when the run dies is
@@ -45,7 +61,7 @@ class _Committer:
   def __init__(self, root, manifest, cfg, workers=None, window=0, procs=0):
     self.root, self.manifest, self.cfg = root, manifest, cfg
     self.procs = check_write_procs(procs)
-    self.workers = workers or max(1, min(16, (os.cpu_count() or 2) - 1))
+    self.workers = workers or default_writers()
     # shards that may be pending when `submit` returns: `window` (the shards of one source call),
     # at least 2 x workers - 1, so that one call's shards are written while the next call runs.
     # With only 2 x workers (30 shards of 32 at 15 writers) the generator waited for nearly all of
@@ -99,13 +115,7 @@ class _Committer:
 
   def _check_room(self, n):
     """Before the first shard with procs > 0: every writer thread's block fits in shared memory."""
-    need = self.workers * write_procs.field_layout(schema.field_specs(self.cfg), n)[1]
-    free = write_procs.free_shared_bytes()
-    if free is not None and need > free:
-      raise GenError(f"--write-procs needs {need / 2**30:.2f} GiB of shared memory ({self.workers} "
-                     f"writer threads x a block of {n} episodes) but {write_procs._SHM_DIR} has "
-                     f"{free / 2**30:.2f} GiB free; use a smaller --shard-size, fewer writer "
-                     "threads, or --write-procs 0")
+    check_shared_room(self.cfg, n, self.workers)
 
   def _record(self, fut, counts, state):
     entry, busy, *split = fut.result()  # re-raises a writer error

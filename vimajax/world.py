@@ -25,6 +25,7 @@ from mujoco import mjx
 
 from vimajax import layout as L
 from vimajax import scene
+from vimajax import shared_contacts
 from vimajax.numerics import full_precision
 from vimajax.world_config import (  # noqa: F401
     GRAPH_MODES, IMPLS, WorldConfig, WorldError, _graph_mode)
@@ -72,6 +73,9 @@ class World(WorldFields):
       self.mx = mjx.put_model(self.m, impl="jax")
       self._d0 = mjx.make_data(self.mx)
     else:
+      unknown = shared_contacts.unknown_shared_fields()
+      if unknown:  # select_batch would keep them whole across a refill (vimajax.shared_contacts)
+        raise WorldError(f"this mujoco_warp shares Data leaves select_batch does not know: {unknown}")
       self.mx = mjx.put_model(self.m, impl="warp", graph_mode=_graph_mode(
           config.graph_mode, jax.default_backend()))
       self._d0 = mjx.make_data(self.m, impl="warp",
@@ -175,11 +179,10 @@ class World(WorldFields):
     buffer (as `merge` does) would hand a taken world the contacts of its PREVIOUS state, which
     `contacts` reports until the next physics step: a suction tip 'touching' an object at once."""
     warp = self.config.impl == "warp"
-    if warp:
-      from mujoco.mjx.warp.types import DATA_NON_VMAP  # the unbatched (shared) Data leaves
+    shared = shared_contacts.shared_fields() if warp else frozenset()
 
     def one(path, n, o):
-      if warp and getattr(path[-1], "name", None) in DATA_NON_VMAP:
+      if getattr(path[-1], "name", None) in shared:
         return o
       t = take.reshape(take.shape + (1,) * (o.ndim - take.ndim))
       return jnp.where(t, n, o)
@@ -188,7 +191,7 @@ class World(WorldFields):
     if not warp:
       return out
     return out.replace(data=out.data.replace(
-        _impl=_merge_contacts(take, new.data._impl, old.data._impl)))
+        _impl=shared_contacts.merge(take, new.data._impl, old.data._impl, out.data._impl)))
 
   def arm_qpos(self, state: WorldState) -> jnp.ndarray:
     """float [6]: the UR5 joint angles (shoulder_pan ... wrist_3)."""
@@ -300,27 +303,6 @@ class World(WorldFields):
   def batch_step(self):
     """jit(vmap(step)) with ctrl [N, 6]; `nstep` static."""
     return jax.jit(jax.vmap(self.step, in_axes=(0, 0, None)), static_argnums=2)
-
-
-def _merge_contacts(take, new, old):
-  """MJX-Warp Data internals (`Data._impl`) of a batch: old's, with the contact buffer holding
-  old's contacts of the worlds where ~take and new's of the worlds where take (by
-  contact__worldid; each source keeps its order). The next collision pass rewrites the buffer
-  from scratch; until then only `World.contacts` reads it. take bool [B]."""
-  size = old.contact__worldid.shape[0]
-  row = jnp.arange(size)
-
-  def mine(imp, taken):  # live entries of the worlds with take == taken
-    wid = jnp.clip(imp.contact__worldid, 0, take.shape[0] - 1)
-    return (row < imp.nacon.reshape(-1)[0]) & (take[wid] == taken)
-
-  keep = jnp.concatenate([mine(old, False), mine(new, True)])
-  idx = jnp.nonzero(keep, size=size, fill_value=0)[0]
-  fields = {f.name: jnp.concatenate([getattr(old, f.name), getattr(new, f.name)])[idx]
-            for f in dataclasses.fields(old)
-            if f.name.startswith("contact__") and getattr(old, f.name).shape[:1] == (size,)}
-  nacon = jnp.minimum(jnp.sum(keep), size).astype(old.nacon.dtype).reshape(old.nacon.shape)
-  return dataclasses.replace(old, nacon=nacon, **fields)
 
 
 def _touch_matrix(entity, geom, on, n, world=None, num_worlds=1):

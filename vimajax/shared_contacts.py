@@ -1,0 +1,58 @@
+"""MJX-Warp's shared Data leaves: the one contact buffer of all worlds, and the counters beside it.
+
+A batched MJX-Warp `Data` keeps some leaves unbatched (`mujoco.mjx.warp.types.DATA_NON_VMAP`):
+the contact buffer (`contact__*`, `nacon`), filled by each collision pass for all worlds and tagged
+by `contact__worldid`, plus sizes and index tables. A per-env select (`World.select_batch`) must
+not broadcast them, and must not keep the old buffer whole either: a world that starts a new
+episode would then report its PREVIOUS state's contacts until the next physics step.
+
+`merge` builds the buffer of a per-env select; `unknown_shared_fields` lists shared leaves that are
+neither contacts nor known sizes, which `World` refuses (a mujoco_warp upgrade that shares another
+per-world array would otherwise be selected wrongly without a sound)."""
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+
+# Shared leaves that are no per-world state: buffer sizes, index tables of the constant model
+# structure, and the collision pass's own scratch counter (rewritten by every pass).
+SIZES_AND_TABLES = frozenset({
+    "nacon", "naconmax", "naccdmax", "ncollision", "njmax", "njmax_nnz", "njmax_pad", "nvmax",
+    "nvmax_pad", "nworld", "cdof_tri_row", "cdof_tri_col"})
+
+
+def shared_fields() -> frozenset[str]:
+  """The unbatched Data leaves of this mujoco_warp version."""
+  from mujoco.mjx.warp.types import DATA_NON_VMAP
+  return frozenset(DATA_NON_VMAP)
+
+
+def unknown_shared_fields(shared: frozenset[str] | None = None) -> list[str]:
+  """Shared leaves neither a contact array nor one of SIZES_AND_TABLES (sorted)."""
+  shared = shared_fields() if shared is None else shared
+  return sorted(f for f in shared if not f.startswith("contact__") and f not in SIZES_AND_TABLES)
+
+
+def merge(take, new, old, into):
+  """MJX-Warp Data internals (`Data._impl`) of a batch: `into` (the per-env select of new and
+  old), with the contact buffer holding old's contacts of the worlds where ~take, then new's of the worlds where take (by
+  contact__worldid; each source keeps its order). take bool [B].
+
+  Where both together exceed the buffer, the entries past its end (new's first) are dropped and
+  `nacon` is the buffer size, as a collision pass that overflows leaves it. The next collision pass
+  rewrites the buffer from scratch; until then only `World.contacts` reads it."""
+  size = old.contact__worldid.shape[0]
+  row = jnp.arange(size)
+
+  def mine(imp, taken):  # live entries of the worlds with take == taken
+    wid = jnp.clip(imp.contact__worldid, 0, take.shape[0] - 1)
+    return (row < imp.nacon.reshape(-1)[0]) & (take[wid] == taken)
+
+  keep = jnp.concatenate([mine(old, False), mine(new, True)])
+  idx = jnp.nonzero(keep, size=size, fill_value=0)[0]
+  fields = {f.name: jnp.concatenate([getattr(old, f.name), getattr(new, f.name)])[idx]
+            for f in dataclasses.fields(old)
+            if f.name.startswith("contact__") and getattr(old, f.name).shape[:1] == (size,)}
+  nacon = jnp.minimum(jnp.sum(keep), size).astype(old.nacon.dtype).reshape(old.nacon.shape)
+  return dataclasses.replace(into, nacon=nacon, **fields)
