@@ -277,9 +277,10 @@ def _probe(sampled, rts, factory, executor, observer, prompt_builder, num_envs, 
 
 def _captures_graphs(executor) -> bool:
   """Whether rollouts on `executor` may capture CUDA graphs (MJX-Warp physics on a GPU)."""
+  from vimajax.world_config import graph_mode_name
   world = getattr(executor, "world", None)
-  return (world is not None and world.config.impl == "warp"
-          and jax.default_backend() == "gpu")
+  return (world is not None and world.config.impl == "warp" and jax.default_backend() == "gpu"
+          and graph_mode_name(world.config.graph_mode) != "none")
 
 
 def _executor(name, num_envs: int, backend: str = "auto"):

@@ -277,10 +277,16 @@ def test_levels_are_sampled_first_where_warp_captures_graphs(monkeypatch):
   sampling thread during a capture aborts the process (H100, 2026-12-17): there the protocol
   samples every level before the first rollout; elsewhere the worker samples ahead."""
   import types
-  world = lambda impl: types.SimpleNamespace(world=types.SimpleNamespace(
-      config=types.SimpleNamespace(impl=impl)))
+  world = lambda impl, graph="auto": types.SimpleNamespace(world=types.SimpleNamespace(
+      config=types.SimpleNamespace(impl=impl, graph_mode=graph)))
   assert not protocol._captures_graphs("kinematic")
   monkeypatch.setattr(protocol.jax, "default_backend", lambda: "gpu")
+  monkeypatch.delenv("VIMAJAX_GRAPH_MODE", raising=False)
   assert protocol._captures_graphs(world("warp")) and not protocol._captures_graphs(world("jax"))
+  assert not protocol._captures_graphs(world("warp", "none"))
+  monkeypatch.setenv("VIMAJAX_GRAPH_MODE", "none")
+  assert not protocol._captures_graphs(world("warp"))
+  monkeypatch.setenv("VIMAJAX_GRAPH_MODE", "warp")
+  assert protocol._captures_graphs(world("warp"))
   monkeypatch.setattr(protocol.jax, "default_backend", lambda: "cpu")
   assert not protocol._captures_graphs(world("warp"))

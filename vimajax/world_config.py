@@ -38,13 +38,20 @@ GRAPH_MODES = ("auto", "warp", "jax", "none", "warp_staged", "warp_staged_ex")
 CPU_GRAPH_MODES = ("auto", "jax", "none")  # Warp captures no graph of a CPU FFI call
 
 
-def _graph_mode(name: str, platform: str = "gpu"):
-  """WorldConfig.graph_mode (checked by World) -> mjx's GraphMode (None: MJX's default). On a CPU
-  `platform` only the modes Warp's CPU FFI calls take are valid (auto, jax, none)."""
+def graph_mode_name(name: str) -> str:
+  """WorldConfig.graph_mode with "auto" resolved through VIMAJAX_GRAPH_MODE (still "auto" when
+  that is unset: MJX's default, which captures CUDA graphs on a GPU)."""
   if name == "auto":
     name = os.environ.get("VIMAJAX_GRAPH_MODE", "auto")
     if name not in GRAPH_MODES:
       raise WorldError(f"unknown VIMAJAX_GRAPH_MODE {name!r}; valid: {', '.join(GRAPH_MODES)}")
+  return name
+
+
+def _graph_mode(name: str, platform: str = "gpu"):
+  """WorldConfig.graph_mode (checked by World) -> mjx's GraphMode (None: MJX's default). On a CPU
+  `platform` only the modes Warp's CPU FFI calls take are valid (auto, jax, none)."""
+  name = graph_mode_name(name)
   if platform == "cpu" and name not in CPU_GRAPH_MODES:
     raise WorldError(f"graph_mode {name!r} captures CUDA graphs, which need a GPU; valid on the "
                      f"CPU: {', '.join(CPU_GRAPH_MODES)}")
