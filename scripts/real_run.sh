@@ -19,7 +19,8 @@
 #                            second call on the same warm machine resumes generation (same
 #                            arguments) and training (latest checkpoint)
 #   PHASES ["gen train eval"]
-#   gen:   EPISODES_PER_TASK [770] (x 13 training tasks = 10,010), GEN_ENVS [1024], GEN_BACKEND
+#   gen:   EPISODES_PER_TASK [770] (x 13 training tasks = 10,010), GEN_ENVS [1024], GEN_QUEUE
+#          [the source's default; 4 at 4096 envs: one call of 16,384 requests], GEN_BACKEND
 #          [auto: warp on a GPU], GEN_EXECUTOR [auto: physics on a GPU; kinematic is the fallback],
 #          GEN_SOURCE [sim], GEN_SECONDS [170]: soft budget (stop after the source call that passes
 #          it, shards committed); hard kill at GEN_SECONDS + GEN_GRACE [45]. If that commits no
@@ -90,7 +91,7 @@ from vimajax import gen
 out, executor, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
 kw = dict(episodes_per_task=${EPISODES_PER_TASK:-770}, num_envs=${GEN_ENVS:-1024},
           backend="${GEN_BACKEND:-auto}", source="${GEN_SOURCE:-sim}", executor=executor,
-          max_seconds=seconds, progress=False)
+          max_seconds=seconds, progress=False, queue=${GEN_QUEUE:-None})
 ok = inspect.signature(gen.generate).parameters
 dropped = sorted(k for k in kw if k not in ok)
 if dropped:
