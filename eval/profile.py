@@ -146,12 +146,11 @@ def probe_tick(taskset, policy, executor, observer, episodes, prompts, keys, *,
   act and observe parts get the lanes' carries tiled to B (their values do not change the time;
   a 20M agent's carry for 4096 prompts at once did not fit an H100's 78 GiB, 2026-12-17).
   -> {part: dict(first_s, ms)}: first call (compile) seconds, then ms per call."""
-  import dataclasses
-  import functools
   import jax
   import jax.numpy as jnp
   from vimajax import rollout as R
   from vimajax.policy import Obs
+  from vimajax.rollout_queue import lane_starts
   from benchmarks.timing import timed
   from vimajax.tasks.base import clip_action
   ex = R.prepared_executor(taskset, executor)
@@ -165,9 +164,7 @@ def probe_tick(taskset, policy, executor, observer, episodes, prompts, keys, *,
     res[name] = dict(first_s=round(first, 3), ms=round(1e3 * per, 3))
     return out
 
-  no_carry = dataclasses.replace(policy, init_carry=lambda episode, prompt: None)
-  start_world = jax.vmap(functools.partial(R._start, taskset, no_carry, ex, include_oracle_goals))
-  init_carry = jax.vmap(policy.init_carry)
+  start_world, init_carry = lane_starts(taskset, policy, ex, include_oracle_goals)
   head = lambda t: None if t is None else jax.tree.map(lambda x: x[:lanes], t)
   tile = jnp.arange(n) % lanes
 

@@ -69,6 +69,16 @@ def claim_order(taskset: R.TaskSet, task_ids, count):
   return jnp.argsort(-lim, stable=True).astype(jnp.int32)
 
 
+def lane_starts(taskset, policy, executor, include_oracle_goals: bool):
+  """(start_world, init_carry), both batched: `R._start` without the policy carry (the world
+  reset and task state of every slot; its carry is None) and the policy carry alone, which the
+  queue computes for the claiming lanes only (an agent's prompt encoding)."""
+  no_carry = dataclasses.replace(policy, init_carry=lambda episode, prompt: None)
+  start_world = jax.vmap(functools.partial(R._start, taskset, no_carry, executor,
+                                           include_oracle_goals))
+  return start_world, jax.vmap(policy.init_carry)
+
+
 def queued_rollout(taskset: R.TaskSet, policy, executor, episodes, prompts, keys, count,
                    order=None, *, num_envs: int, observer=None,
                    include_oracle_goals: bool = False, start_lanes: int | None = None) -> R.Records:
@@ -97,9 +107,7 @@ def queued_rollout(taskset: R.TaskSet, policy, executor, episodes, prompts, keys
   limits = jax.vmap(taskset.limit)(episodes.task_id)
   start = jax.vmap(functools.partial(R._start, taskset, policy, executor, inc))
   # with lanes: the fresh world for every slot, the policy carry for the claiming lanes only
-  no_carry = dataclasses.replace(policy, init_carry=lambda episode, prompt: None)
-  start_world = jax.vmap(functools.partial(R._start, taskset, no_carry, executor, inc))
-  init_carry = jax.vmap(policy.init_carry)
+  start_world, init_carry = lane_starts(taskset, policy, executor, inc)
   act = jax.vmap(functools.partial(R._act, policy, executor, observer))
   finish = jax.vmap(functools.partial(R._finish_step, taskset, executor, inc))
   poses = jax.vmap(executor.poses)
