@@ -136,15 +136,30 @@ def _tick(world, cfg, kind, plan, st, c, freeze: bool, contacts=None):
   return _merge(st2, st, ~on), jax.tree_util.tree_map(lambda a, b: jnp.where(on, a, b), c2, c)
 
 
-def _finish(world, cfg, plan, state0, st, c):
-  """Resets an env whose physics went non-finite; the info. -> (WorldState, PrimitiveInfo)."""
+def _outcome(world, cfg, plan, st, c):
+  """Of one env at the end of its primitive: (bad: its physics went non-finite, so it is to be
+  reset; PrimitiveInfo)."""
   sn = sense(world, st)
   bad = sn.bad | (c.failed & plan.ok)  # a NaN met inside the loop: that env is reset
-  fresh = world.reset(state0.layout, world_id=state0.world_id)
-  st = _merge(st, fresh, bad)
   info = PrimitiveInfo(settled=sn.speed < cfg.settle_speed, failed=c.failed | ~c.done | sn.bad,
                        grasped=c.grasped, steps=c.steps)
-  return st, info
+  return bad, info
+
+
+def _finish(world, cfg, plan, state0, st, c):
+  """Resets an env whose physics went non-finite; the info. -> (WorldState, PrimitiveInfo)."""
+  bad, info = _outcome(world, cfg, plan, st, c)
+  fresh = world.reset(state0.layout, world_id=state0.world_id)
+  return _merge(st, fresh, bad), info
+
+
+def _finish_batch(world, cfg, plan, states0, st, c):
+  """`_finish` of a batch [N]: a reset env also takes its reset's entries of MJX-Warp's shared
+  contact buffer (`World.select_batch`), so the next primitive's first tick does not sense the
+  contacts of its broken state. -> (WorldState [N], PrimitiveInfo [N])."""
+  bad, info = jax.vmap(lambda p, s, cc: _outcome(world, cfg, p, s, cc))(plan, st, c)
+  fresh = jax.vmap(lambda s0: world.reset(s0.layout, world_id=s0.world_id))(states0)
+  return world.select_batch(bad, fresh, st), info
 
 
 @full_precision
@@ -188,11 +203,11 @@ def batch_run(world, states, actions: dict, kind: str = "pick_place",
 
 def _batch_loop(world, cfg, kind, plan, states, c0):
   """The while_loop of a batch (leading axis N) over a vmapped `_tick`, until every env is done;
-  then `_finish` per env. -> (WorldState [N], PrimitiveInfo [N])."""
+  then `_finish_batch`. -> (WorldState [N], PrimitiveInfo [N])."""
   tick = jax.vmap(lambda p, s, c, m: _tick(world, cfg, kind, p, s, c, True, m))
   st, c = jax.lax.while_loop(lambda x: jnp.any(_live(cfg, x[1])),
                              lambda x: tick(plan, *x, batch_contacts(world, x[0])), (states, c0))
-  return jax.vmap(lambda p, s0, s, cc: _finish(world, cfg, p, s0, s, cc))(plan, states, st, c)
+  return _finish_batch(world, cfg, plan, states, st, c)
 
 
 # ------------------------------------------------------------------------------------ mixed kinds
