@@ -47,6 +47,7 @@ import numpy as np
 
 from eval import profile, tables, variants
 from eval.agents import agent_io, load_checkpoint
+from eval.executors import EXECUTORS, captures_graphs, make_executor  # noqa: F401
 from eval.levels import (  # noqa: F401
     EVAL_LEVELS, ProtocolError, level_taskset, parse_levels, rollout_taskset)
 from eval.sampling import (  # noqa: F401
@@ -55,7 +56,6 @@ from eval.sampling import (  # noqa: F401
 from vimajax import policy as pol
 from vimajax import rollout as ro
 
-EXECUTORS = ("kinematic", "physics")
 PROBES = (None, "tick", "physics")
 
 
@@ -203,7 +203,7 @@ def evaluate(levels, policy: str = "oracle", checkpoint: str | None = None, *,
   if checkpoint:
     ag = load_checkpoint(checkpoint)
     method, size = ag["method"], paper_size or ag["size"]
-    ex = _executor(executor, num_envs, backend)
+    ex = make_executor(executor, num_envs, backend)
     observer, prompt_builder = agent_io(ag, ex, num_envs, variant)
     like = observer.like()
     factory = lambda ts: pol.model_policy(ag["model"], ag["params"], like, ts.max_steps)
@@ -211,9 +211,9 @@ def evaluate(levels, policy: str = "oracle", checkpoint: str | None = None, *,
   elif policy == "oracle":
     if variant in ("masked_prompt", "corrupted_prompt"):
       log(f"note: the oracle ignores the prompt, so {variant} cannot change its score")
-    factory, ex, name = pol.oracle_policy, _executor(executor, num_envs, backend), "oracle"
+    factory, ex, name = pol.oracle_policy, make_executor(executor, num_envs, backend), "oracle"
   elif policy == "random":
-    factory, ex, name = (lambda ts: pol.random_policy()), _executor(executor, num_envs, backend), "random"
+    factory, ex, name = (lambda ts: pol.random_policy()), make_executor(executor, num_envs, backend), "random"
   else:
     raise ProtocolError(f"unknown policy {policy!r}; valid: oracle, random (or --checkpoint DIR)")
   t0 = time.time()
@@ -231,7 +231,7 @@ def evaluate(levels, policy: str = "oracle", checkpoint: str | None = None, *,
   with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="eval-sample") as pool:
     ahead = {lv: pool.submit(sample_level, lv, tasks, variant, episodes_per_task, num_envs, seed)
              for lv in levels}
-    if _captures_graphs(ex):
+    if captures_graphs(ex):
       concurrent.futures.wait(ahead.values())
     for level in levels:
       results[level], infos[level] = run_level(
@@ -273,25 +273,6 @@ def _probe(sampled, rts, factory, executor, observer, prompt_builder, num_envs, 
   return profile.probe_tick(ts, policy, ex, observer, batch, prompts,
                             jnp.asarray(sampled["keys"][pad]), include_oracle_goals=inc,
                             physics=physics, start_lanes=start_lanes)
-
-
-def _captures_graphs(executor) -> bool:
-  """Whether rollouts on `executor` may capture CUDA graphs (MJX-Warp physics on a GPU)."""
-  from vimajax.world_config import graph_mode_name
-  world = getattr(executor, "world", None)
-  return (world is not None and world.config.impl == "warp" and jax.default_backend() == "gpu"
-          and graph_mode_name(world.config.graph_mode) != "none")
-
-
-def _executor(name, num_envs: int, backend: str = "auto"):
-  """"kinematic", or a PhysicsExecutor on a world for `num_envs` worlds (backend auto: MJX-Warp
-  on a GPU, else MJX-JAX; warp sizes its shared contact buffer for the batch)."""
-  if name == "kinematic":
-    return "kinematic"
-  from vimajax.sim_source import resolve_impl
-  from vimajax.world import World, WorldConfig
-  impl = resolve_impl(backend)
-  return ro.PhysicsExecutor(World(WorldConfig(impl=impl, num_envs=num_envs if impl == "warp" else 1)))
 
 
 def main(argv=None) -> int:

@@ -8,7 +8,7 @@ import jax
 import numpy as np
 import pytest
 
-from eval import paper, protocol, tables, variants
+from eval import executors, paper, protocol, tables, variants
 
 TINY_TASKS = ["visual_manipulation", "rotate"]
 
@@ -279,14 +279,14 @@ def test_levels_are_sampled_first_where_warp_captures_graphs(monkeypatch):
   import types
   world = lambda impl, graph="auto": types.SimpleNamespace(world=types.SimpleNamespace(
       config=types.SimpleNamespace(impl=impl, graph_mode=graph)))
-  assert not protocol._captures_graphs("kinematic")
+  assert not executors.captures_graphs("kinematic")
   monkeypatch.setattr(protocol.jax, "default_backend", lambda: "gpu")
   monkeypatch.delenv("VIMAJAX_GRAPH_MODE", raising=False)
-  assert protocol._captures_graphs(world("warp")) and not protocol._captures_graphs(world("jax"))
-  assert not protocol._captures_graphs(world("warp", "none"))
+  assert executors.captures_graphs(world("warp")) and not executors.captures_graphs(world("jax"))
+  assert not executors.captures_graphs(world("warp", "none"))
   monkeypatch.setenv("VIMAJAX_GRAPH_MODE", "none")
-  assert not protocol._captures_graphs(world("warp"))
+  assert not executors.captures_graphs(world("warp"))
   monkeypatch.setenv("VIMAJAX_GRAPH_MODE", "warp")
-  assert protocol._captures_graphs(world("warp"))
+  assert executors.captures_graphs(world("warp"))
   monkeypatch.setattr(protocol.jax, "default_backend", lambda: "cpu")
-  assert not protocol._captures_graphs(world("warp"))
+  assert not executors.captures_graphs(world("warp"))
