@@ -199,13 +199,20 @@ def test_other_arguments_against_existing_dir_error(small):
 
 def test_runs_record_the_revision_and_a_resume_across_revisions_says_so(tmp_path):
   out, said = tmp_path / "rev", []
-  _gen(out, tasks="rotate,twist", episodes_per_task=4, num_envs=2, shard_size=2, max_seconds=0)
+  run = lambda **kw: _gen(out, tasks="rotate,twist", episodes_per_task=4, num_envs=2,
+                          shard_size=2, log=said.append, **kw)
+  run(max_seconds=0)
+  run(max_seconds=0)  # a resume by the same checkout: quiet
   manifest = store.read_manifest(out)
-  assert not manifest["complete"]
-  assert manifest["runs"][0]["revision"] == gen._revision() != ""
+  assert not manifest["complete"] and len(manifest["runs"]) == 2
+  assert manifest["runs"][0]["revision"] == manifest["runs"][1]["revision"]
+  assert manifest["runs"][0]["revision"] == gen._revision()
+  if (ROOT / ".git").exists():
+    assert len(manifest["runs"][0]["revision"].split("+")[0]) == 40  # the commit's sha
+  assert not any("begun by revision" in line for line in said), said
   manifest["runs"][0]["revision"] = "0123abc"  # as if begun by another checkout
   store.write_json_atomic(out / store.MANIFEST, manifest)
-  _gen(out, tasks="rotate,twist", episodes_per_task=4, num_envs=2, shard_size=2, log=said.append)
+  run()
   assert any("begun by revision(s) 0123abc" in line for line in said), said
   assert store.read_manifest(out)["complete"]
 

@@ -117,6 +117,31 @@ def test_fixed_and_empty_slots_hold_their_pose(world, fns):
   assert (np.asarray(n) < 400).all() and (np.asarray(fns["speed"](settled)) < 5e-3).all()
 
 
+def test_select_batch_takes_each_worlds_rows_and_contacts(world, fns):
+  """Per env: new's state (every batched leaf, MJX-Warp's Data internals included) where taken,
+  else old's; each world then reports the contacts of its own source (MJX-Warp: one shared
+  buffer, merged by world)."""
+  from vimajax import shared_contacts
+  old = world.batch_reset(_stack(*HETERO))
+  old = _run(world, old, old.data.ctrl, 2 * NSTEP)  # resting on the table: contacts
+  new = world.batch_reset(_stack(HETERO[1], HETERO[0]))
+  out = jax.jit(world.select_batch)(jnp.array([False, True]), new, old)
+  shared = shared_contacts.shared_fields() if world.config.impl == "warp" else frozenset()
+  leaves = lambda t: jax.tree_util.tree_leaves_with_path(t)
+  checked = 0
+  for (path, o), (_, n), (_, x) in zip(leaves(old), leaves(new), leaves(out)):
+    if getattr(path[-1], "name", None) in shared:
+      continue
+    np.testing.assert_array_equal(x[0], o[0], err_msg=jax.tree_util.keystr(path))
+    np.testing.assert_array_equal(x[1], n[1], err_msg=jax.tree_util.keystr(path))
+    checked += 1
+  assert checked > 20
+  c_old, c_new, c_out = (np.asarray(fns["contacts"](s)) for s in (old, new, out))
+  assert not np.array_equal(c_old[1], c_new[1])  # the sources differ where it matters
+  np.testing.assert_array_equal(c_out[0], c_old[0])
+  np.testing.assert_array_equal(c_out[1], c_new[1])
+
+
 def test_no_recompilation_across_layouts(world):
   from vimajax.sample_render import random_layout
   before_r, before_s = world.batch_reset._cache_size(), world.batch_step._cache_size()

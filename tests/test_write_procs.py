@@ -173,6 +173,7 @@ def test_too_little_shared_memory_is_an_error_before_any_shard(tmp_path, monkeyp
   monkeypatch.setattr(write_procs, "free_shared_bytes", lambda: 2**20)
   with pytest.raises(gen.GenError, match="GiB of shared memory .* --write-procs 0"):
     _gen(tmp_path / "x", writers=2, write_procs=1)
+  assert not (tmp_path / "x" / "manifest.json").exists()  # refused before the dataset was begun
   assert not list((tmp_path / "x").glob("shard-*"))
 
 

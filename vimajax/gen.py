@@ -131,8 +131,6 @@ def generate(out: str | Path = DEFAULT_OUT, *, tasks: str = "all", episodes_per_
   partition = canonical_partition(partition)
   task_list = resolve_tasks(tasks, partition)
   cfg = schema.DataConfig(store_rgb=store_rgb)
-  if write_procs:  # before the source's compile, not at the first shard minutes later
-    check_shared_room(cfg, shard_size, writers or default_writers())
   if source_obj is not None and source_obj.num_envs < num_envs:
     raise GenError(f"source_obj has num_envs={source_obj.num_envs} < {num_envs}")
   src = source_obj if source_obj is not None else make_source(source, cfg, num_envs, backend,
@@ -156,6 +154,8 @@ def generate(out: str | Path = DEFAULT_OUT, *, tasks: str = "all", episodes_per_
         return json.loads((root / store.SUMMARY).read_text())
     else:
       manifest = store.new_manifest(identity, cfg, _versions())
+    if write_procs:  # before the source's first call (its compile), not at the first shard
+      check_shared_room(cfg, min(shard_size, plan.total), writers or default_writers())
     revision = _revision()
     earlier = sorted({r.get("revision", "unknown") for r in manifest["runs"]} - {revision})
     if earlier:

@@ -31,7 +31,8 @@ def shared_fields() -> frozenset[str]:
 def unknown_shared_fields(shared: frozenset[str] | None = None) -> list[str]:
   """Shared leaves neither a contact array nor one of SIZES_AND_TABLES (sorted)."""
   shared = shared_fields() if shared is None else shared
-  return sorted(f for f in shared if not f.startswith("contact__") and f not in SIZES_AND_TABLES)
+  known = lambda f: f.startswith("contact__") or f in SIZES_AND_TABLES
+  return sorted(f for f in shared if not known(f))
 
 
 def merge(take, new, old, into):
@@ -51,8 +52,10 @@ def merge(take, new, old, into):
 
   keep = jnp.concatenate([mine(old, False), mine(new, True)])
   idx = jnp.nonzero(keep, size=size, fill_value=0)[0]
-  fields = {f.name: jnp.concatenate([getattr(old, f.name), getattr(new, f.name)])[idx]
-            for f in dataclasses.fields(old)
-            if f.name.startswith("contact__") and getattr(old, f.name).shape[:1] == (size,)}
+  names = [f.name for f in dataclasses.fields(old) if f.name.startswith("contact__")]
+  odd = [n for n in names if getattr(old, n).shape[:1] != (size,)]
+  if odd:  # not one row per buffer entry: this merge would keep them whole
+    raise ValueError(f"contact fields without the buffer's {size} rows: {odd}")
+  fields = {n: jnp.concatenate([getattr(old, n), getattr(new, n)])[idx] for n in names}
   nacon = jnp.minimum(jnp.sum(keep), size).astype(old.nacon.dtype).reshape(old.nacon.shape)
   return dataclasses.replace(into, nacon=nacon, **fields)
