@@ -20,6 +20,7 @@ class Impl:
   contact__worldid: jnp.ndarray  # int [SIZE]
   contact__dist: jnp.ndarray     # float [SIZE]
   contact__pos: jnp.ndarray      # float [SIZE, 3]
+  contact__vert: jnp.ndarray     # int [0, 2]: a flex field, empty without flexes
   nacon: jnp.ndarray             # int [1]
   qM: jnp.ndarray                # float [B, 2]: a batched leaf
 
@@ -32,7 +33,8 @@ def buffer(entries, tag, batch=3):
   dist = np.full(SIZE, -1.0, np.float32)
   dist[:n] = tag + np.arange(n)
   pos = np.repeat(dist[:, None], 3, 1)
-  return Impl(jnp.asarray(wid), jnp.asarray(dist), jnp.asarray(pos), jnp.asarray([n], jnp.int32),
+  return Impl(jnp.asarray(wid), jnp.asarray(dist), jnp.asarray(pos), jnp.zeros((0, 2), jnp.int32),
+              jnp.asarray([n], jnp.int32),
               jnp.full((batch, 2), tag, jnp.float32))
 
 
@@ -67,6 +69,13 @@ def test_overflow_keeps_old_first_and_caps_the_count():
   worlds, dists = live(out)
   assert len(worlds) == SIZE
   assert dists == [10.0, 11.0, 12.0, 13.0, 20.0, 21.0]
+
+
+def test_a_contact_field_not_shaped_like_the_buffer_is_an_error():
+  old, new = buffer([0], 10.0), buffer([1], 20.0)
+  bad = dataclasses.replace(old, contact__vert=jnp.zeros((3, 2), jnp.int32))
+  with pytest.raises(ValueError, match="contact__vert"):
+    SC.merge(jnp.zeros(3, bool), new, bad, old)
 
 
 def test_unknown_shared_fields():

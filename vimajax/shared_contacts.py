@@ -52,7 +52,9 @@ def merge(take, new, old, into):
 
   keep = jnp.concatenate([mine(old, False), mine(new, True)])
   idx = jnp.nonzero(keep, size=size, fill_value=0)[0]
-  names = [f.name for f in dataclasses.fields(old) if f.name.startswith("contact__")]
+  # the flex contact fields (elem, flex, vert) are empty in a scene without flexes
+  names = [f.name for f in dataclasses.fields(old)
+           if f.name.startswith("contact__") and getattr(old, f.name).size]
   odd = [n for n in names if getattr(old, n).shape[:1] != (size,)]
   if odd:  # not one row per buffer entry: this merge would keep them whole
     raise ValueError(f"contact fields without the buffer's {size} rows: {odd}")
