@@ -1,4 +1,5 @@
-"""vimajax.shared_contacts: the contact buffer of a per-env select, on hand-built buffers (no physics).
+"""vimajax.shared_contacts: the contact buffer of a per-env select, on hand-built buffers (no
+physics).
 
 A stand-in for MJX-Warp's `Data._impl`: a shared contact buffer (contact__* of the buffer's size,
 tagged by contact__worldid, `nacon` live entries) and one batched per-world leaf."""

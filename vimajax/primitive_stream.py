@@ -43,10 +43,8 @@ def default_lanes(num_envs: int, refill_every: int) -> int:
 def _env_axis(world):
   """Predicate on a WorldState leaf's tree path: does it carry the env axis? MJX-Warp keeps its
   contact buffer and counters unbatched (one for all worlds): those leaves are shared."""
-  if world.config.impl != "warp":
-    return lambda path: True
-  from mujoco.mjx.warp.types import DATA_NON_VMAP
-  return lambda path: getattr(path[-1], "name", None) not in DATA_NON_VMAP
+  from vimajax.shared_contacts import per_env_leaf
+  return per_env_leaf(world.config.impl)
 
 
 def _take(tree, idx, per_env):

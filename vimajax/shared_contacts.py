@@ -28,6 +28,15 @@ def shared_fields() -> frozenset[str]:
   return frozenset(DATA_NON_VMAP)
 
 
+def per_env_leaf(impl: str):
+  """Predicate on a WorldState leaf's tree path: does it carry the env axis? On MJX-Warp the
+  shared leaves (`shared_fields`) do not; on MJX-JAX every leaf does."""
+  if impl != "warp":
+    return lambda path: True
+  shared = shared_fields()
+  return lambda path: getattr(path[-1], "name", None) not in shared
+
+
 def unknown_shared_fields(shared: frozenset[str] | None = None) -> list[str]:
   """Shared leaves neither a contact array nor one of SIZES_AND_TABLES (sorted)."""
   shared = shared_fields() if shared is None else shared
@@ -37,8 +46,8 @@ def unknown_shared_fields(shared: frozenset[str] | None = None) -> list[str]:
 
 def merge(take, new, old, into):
   """MJX-Warp Data internals (`Data._impl`) of a batch: `into` (the per-env select of new and
-  old), with the contact buffer holding old's contacts of the worlds where ~take, then new's of the worlds where take (by
-  contact__worldid; each source keeps its order). take bool [B].
+  old), with the contact buffer holding old's contacts of the worlds where ~take, then new's of
+  the worlds where take (by contact__worldid; each source keeps its order). take bool [B].
 
   Where both together exceed the buffer, the entries past its end (new's first) are dropped and
   `nacon` is the buffer size, as a collision pass that overflows leaves it. The next collision pass

@@ -75,7 +75,8 @@ class World(WorldFields):
     else:
       unknown = shared_contacts.unknown_shared_fields()
       if unknown:  # select_batch would keep them whole across a refill (vimajax.shared_contacts)
-        raise WorldError(f"this mujoco_warp shares Data leaves select_batch does not know: {unknown}")
+        raise WorldError(f"this mujoco_warp shares Data leaves select_batch does not know: "
+                         f"{unknown}")
       self.mx = mjx.put_model(self.m, impl="warp", graph_mode=_graph_mode(
           config.graph_mode, jax.default_backend()))
       self._d0 = mjx.make_data(self.m, impl="warp",
@@ -178,17 +179,16 @@ class World(WorldFields):
     merged too: old's contacts of the worlds kept, new's of the worlds taken. Keeping old's whole
     buffer (as `merge` does) would hand a taken world the contacts of its PREVIOUS state, which
     `contacts` reports until the next physics step: a suction tip 'touching' an object at once."""
-    warp = self.config.impl == "warp"
-    shared = shared_contacts.shared_fields() if warp else frozenset()
+    per_env = shared_contacts.per_env_leaf(self.config.impl)
 
     def one(path, n, o):
-      if getattr(path[-1], "name", None) in shared:
+      if not per_env(path):
         return o
       t = take.reshape(take.shape + (1,) * (o.ndim - take.ndim))
       return jnp.where(t, n, o)
 
     out = jax.tree_util.tree_map_with_path(one, new, old)
-    if not warp:
+    if self.config.impl != "warp":
       return out
     return out.replace(data=out.data.replace(
         _impl=shared_contacts.merge(take, new.data._impl, old.data._impl, out.data._impl)))
