@@ -87,3 +87,19 @@ def test_unknown_shared_fields():
 def test_this_mujoco_warp_shares_only_known_fields():
   pytest.importorskip("warp")
   assert SC.unknown_shared_fields() == []
+
+
+def test_relabel_tags_each_lanes_contacts_with_its_slot_and_drops_unused_lanes():
+  lanes = buffer([0, 1, 0, 2], tag=30.0)  # contacts of a batch of 3 lanes
+  out = jax.jit(SC.relabel)(lanes, jnp.asarray([4, -1, 1]))  # lane 1 dropped
+  assert live(out) == ([4, 4, 1], [30.0, 32.0, 33.0])
+  np.testing.assert_array_equal(out.contact__pos[:3, 0], [30.0, 32.0, 33.0])
+  np.testing.assert_array_equal(out.qM, lanes.qM)  # only the buffer changes
+
+
+def test_relabelled_lanes_merge_into_their_slots():
+  old = buffer([0, 1, 2, 3, 4], tag=10.0)
+  lanes = buffer([1, 0, 1], tag=20.0)  # lane 0 -> slot 3, lane 1 -> slot 0
+  take = jnp.zeros(5, bool).at[jnp.asarray([3, 0])].set(True)
+  out = SC.merge(take, SC.relabel(lanes, jnp.asarray([3, 0])), old, buffer([], 0.0, batch=5))
+  assert live(out) == ([1, 2, 4, 0, 3, 0], [11.0, 12.0, 14.0, 20.0, 21.0, 22.0])

@@ -142,6 +142,40 @@ def test_select_batch_takes_each_worlds_rows_and_contacts(world, fns):
   np.testing.assert_array_equal(c_out[1], c_new[1])
 
 
+def test_put_batch_sets_the_slots_rows_and_their_lanes_contacts(world, fns):
+  """Rows of a batch from states computed as a batch of other size (a refill's lanes, reset by
+  one vmapped call): each slot's leaves and contacts come from its lane; a dropped lane (slot >= B)
+  changes nothing. MJX-Warp tags the lanes' contacts 0..R-1, which must be re-tagged."""
+  from vimajax import shared_contacts
+  old = world.batch_reset(_stack(*HETERO))
+  old = _run(world, old, old.data.ctrl, 2 * NSTEP)  # resting on the table: contacts
+  slots = jnp.array([1, 2], jnp.int32)  # lane 0 -> env 1; lane 1 dropped (2 >= B)
+  # 4 mm into the table, so that the reset reports contacts: lane 0 a lone block, lane 1 HETERO[1]
+  lanes = _stack(_layout([("block", (0.45, 0.0), -0.004, 0.0)]), HETERO[1])
+  lanes = lanes.replace(pos=lanes.pos.at[1, :, 2].add(-0.004))
+  reset = jax.jit(jax.vmap(lambda l, i: world.reset(l, world_id=i)))
+  new = reset(lanes, slots)
+  out = jax.jit(world.put_batch)(old, slots, new)
+  shared = shared_contacts.shared_fields() if world.config.impl == "warp" else frozenset()
+  checked = 0
+  for (path, o), (_, n), (_, x) in zip(*(jax.tree_util.tree_leaves_with_path(t)
+                                         for t in (old, new, out))):
+    if getattr(path[-1], "name", None) in shared:
+      continue
+    np.testing.assert_array_equal(x[0], o[0], err_msg=jax.tree_util.keystr(path))
+    np.testing.assert_array_equal(x[1], n[0], err_msg=jax.tree_util.keystr(path))
+    checked += 1
+  assert checked > 20
+  # each lane's own contacts: the same reset read with world ids 0..R-1 (its batch positions)
+  c_lanes = np.asarray(fns["contacts"](reset(lanes, jnp.arange(2, dtype=jnp.int32))))
+  c_old, c_out = np.asarray(fns["contacts"](old)), np.asarray(fns["contacts"](out))
+  assert not np.array_equal(c_old[1], c_lanes[0])
+  if world.config.impl == "warp":  # (MJX-JAX's reset reports no contacts)
+    assert c_lanes[0].any() and not np.array_equal(c_lanes[1], c_lanes[0])
+  np.testing.assert_array_equal(c_out[0], c_old[0])
+  np.testing.assert_array_equal(c_out[1], c_lanes[0])
+
+
 def test_no_recompilation_across_layouts(world):
   from vimajax.sample_render import random_layout
   before_r, before_s = world.batch_reset._cache_size(), world.batch_step._cache_size()

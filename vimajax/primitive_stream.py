@@ -52,10 +52,10 @@ def _take(tree, idx, per_env):
   return jax.tree_util.tree_map_with_path(lambda p, x: x[idx] if per_env(p) else x, tree)
 
 
-def _put(base, idx, new, per_env):
-  """base [N] with rows idx [R] set to new [R]; an index >= N is dropped; shared leaves: base's."""
-  return jax.tree_util.tree_map_with_path(
-      lambda p, b, n: b.at[idx].set(n, mode="drop") if per_env(p) else b, base, new)
+def _put(base, idx, new):
+  """base [N] with rows idx [R] set to new [R]; an index >= N is dropped (plans, controllers;
+  world states go through `World.put_batch`, which also moves MJX-Warp's shared contacts)."""
+  return jax.tree.map(lambda b, n: b.at[idx].set(n, mode="drop"), base, new)
 
 
 def _check(world, layouts, actions, kind, num_envs, refill_every, lanes):
@@ -129,8 +129,8 @@ def stream_run(world, layouts, actions: dict, kind: str = "pick_place",
     fresh = reset(trial(layouts, nt), ic)
     plan_n, ctrl_n = start(fresh, trial(actions, nt))
     put = jnp.where(take, idx, n)
-    states = _put(states, put, fresh, per_env)
-    plans, ctrls = _put(plans, put, plan_n, always), _put(ctrls, put, ctrl_n, always)
+    states = world.put_batch(states, put, fresh)
+    plans, ctrls = _put(plans, put, plan_n), _put(ctrls, put, ctrl_n)
     tid = tid.at[idx].set(jnp.where(take, new_t, -1), mode="drop")
     return states, plans, ctrls, tid, nxt + jnp.sum(take, dtype=jnp.int32), it, out
 

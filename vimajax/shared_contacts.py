@@ -6,7 +6,8 @@ by `contact__worldid`, plus sizes and index tables. A per-env select (`World.sel
 not broadcast them, and must not keep the old buffer whole either: a world that starts a new
 episode would then report its PREVIOUS state's contacts until the next physics step.
 
-`merge` builds the buffer of a per-env select; `unknown_shared_fields` lists shared leaves that are
+`merge` builds the buffer of a per-env select, `relabel` re-tags a buffer computed for other
+batch positions (a refill's lanes); `unknown_shared_fields` lists shared leaves that are
 neither contacts nor known sizes, which `World` refuses (a mujoco_warp upgrade that shares another
 per-world array would otherwise be selected wrongly without a sound)."""
 from __future__ import annotations
@@ -44,6 +45,33 @@ def unknown_shared_fields(shared: frozenset[str] | None = None) -> list[str]:
   return sorted(f for f in shared if not known(f))
 
 
+def _contact_names(imp) -> list[str]:
+  """The buffer's contact fields, each one row per entry (an error otherwise: a merge or relabel
+  would keep it whole). The flex fields (elem, flex, vert) are empty without flexes: left out."""
+  size = imp.contact__worldid.shape[0]
+  names = [f.name for f in dataclasses.fields(imp)
+           if f.name.startswith("contact__") and getattr(imp, f.name).size]
+  odd = [n for n in names if getattr(imp, n).shape[:1] != (size,)]
+  if odd:
+    raise ValueError(f"contact fields without the buffer's {size} rows: {odd}")
+  return names
+
+
+def relabel(imp, world_of):
+  """`imp`'s contact buffer with each entry of lane l tagged world_of[l] (int [R]; l is the
+  entry's contact__worldid, i.e. its env's position in the batch that computed it); the entries of
+  lanes with world_of[l] < 0 are dropped, the rest keep their order. For states computed as a
+  batch of R lanes and put into other rows of a batch (`World.put_batch`)."""
+  size = imp.contact__worldid.shape[0]
+  wid = world_of[jnp.clip(imp.contact__worldid, 0, world_of.shape[0] - 1)]
+  keep = (jnp.arange(size) < imp.nacon.reshape(-1)[0]) & (wid >= 0)
+  idx = jnp.nonzero(keep, size=size, fill_value=0)[0]
+  fields = {n: getattr(imp, n)[idx] for n in _contact_names(imp)}
+  fields["contact__worldid"] = wid.astype(imp.contact__worldid.dtype)[idx]
+  nacon = jnp.sum(keep).astype(imp.nacon.dtype).reshape(imp.nacon.shape)
+  return dataclasses.replace(imp, nacon=nacon, **fields)
+
+
 def merge(take, new, old, into):
   """MJX-Warp Data internals (`Data._impl`) of a batch: `into` (the per-env select of new and
   old), with the contact buffer holding old's contacts of the worlds where ~take, then new's of
@@ -61,12 +89,7 @@ def merge(take, new, old, into):
 
   keep = jnp.concatenate([mine(old, False), mine(new, True)])
   idx = jnp.nonzero(keep, size=size, fill_value=0)[0]
-  # the flex contact fields (elem, flex, vert) are empty in a scene without flexes
-  names = [f.name for f in dataclasses.fields(old)
-           if f.name.startswith("contact__") and getattr(old, f.name).size]
-  odd = [n for n in names if getattr(old, n).shape[:1] != (size,)]
-  if odd:  # not one row per buffer entry: this merge would keep them whole
-    raise ValueError(f"contact fields without the buffer's {size} rows: {odd}")
-  fields = {n: jnp.concatenate([getattr(old, n), getattr(new, n)])[idx] for n in names}
+  fields = {n: jnp.concatenate([getattr(old, n), getattr(new, n)])[idx]
+            for n in _contact_names(old)}
   nacon = jnp.minimum(jnp.sum(keep), size).astype(old.nacon.dtype).reshape(old.nacon.shape)
   return dataclasses.replace(into, nacon=nacon, **fields)

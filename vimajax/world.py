@@ -193,6 +193,22 @@ class World(WorldFields):
     return out.replace(data=out.data.replace(
         _impl=shared_contacts.merge(take, new.data._impl, old.data._impl, out.data._impl)))
 
+  def put_batch(self, base: WorldState, slots: jnp.ndarray, new: WorldState) -> WorldState:
+    """A BATCH `base` [B] with rows slots int [R] set to `new` [R] (e.g. a reset vmapped over R
+    lanes); a slot >= B is dropped. On MJX-Warp the contact buffer is merged as in `select_batch`:
+    new's contacts, tagged by lane (0..R-1), are re-tagged with their slots and replace those
+    worlds' contacts in base's buffer; a dropped lane's contacts are dropped."""
+    per_env = shared_contacts.per_env_leaf(self.config.impl)
+    out = jax.tree_util.tree_map_with_path(
+        lambda p, b, n: b.at[slots].set(n, mode="drop") if per_env(p) else b, base, new)
+    if self.config.impl != "warp":
+      return out
+    batch = base.data.qpos.shape[0]
+    take = jnp.zeros(batch, bool).at[slots].set(True, mode="drop")
+    lanes = shared_contacts.relabel(new.data._impl, jnp.where(slots < batch, slots, -1))
+    return out.replace(data=out.data.replace(
+        _impl=shared_contacts.merge(take, lanes, base.data._impl, out.data._impl)))
+
   def arm_qpos(self, state: WorldState) -> jnp.ndarray:
     """float [6]: the UR5 joint angles (shoulder_pan ... wrist_3)."""
     return state.data.qpos[self.ix.arm_qpos]
