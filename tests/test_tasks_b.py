@@ -63,7 +63,9 @@ def run(request):
   pos, quat = base.initial_object_pose(e0.layout)
   st = task.init_state(e0)
   ev = _jit(lambda e, s, p, q: task.evaluate(e, s, p, q, False), e0, st, pos, quat)
-  return dict(name=name, task=task, cfg=cfg, level=level, keys=keys, ep=ep, r=r, f=f, ev=ev)
+  oracle = jax.jit(lambda e, s, p, q: task.oracle(None, e, s, p, q))  # compiled at its first use
+  return dict(name=name, task=task, cfg=cfg, level=level, keys=keys, ep=ep, r=r, f=f, ev=ev,
+              oracle=oracle)
 
 
 class Env:
@@ -453,7 +455,7 @@ def test_touching_oracle_turns_clear_of_the_block_it_pushed(run):
       match, dirs = t13.last_push(pos[2, :2], quat[2])
       assert bool(match.any())
       np.testing.assert_allclose(np.asarray(dirs[jnp.argmax(match)]), west, atol=1e-3)
-      a = run["task"].oracle(None, env.ep, env.state, pos, quat)
+      a = run["oracle"](env.ep, env.state, pos, quat)
       gap = sweep_push.blade_traverse_gap(pos[2, :2], quat[2], jnp.asarray(west),
                                           a.pose0_position, a.pose1_position)
       assert float(gap) > t13.TRAVERSE_MARGIN, (yaw, stop, a)
@@ -482,7 +484,7 @@ def test_touching_oracle_turns_off_its_block_without_a_clear_push(run):
   old = sweep_push.blade_traverse_gap(pos[2, :2], quat[2], true_dir,
                                       t13.push_start(env.ep, pos, quat, 2, router), router)
   assert float(old) < 0.0
-  a = run["task"].oracle(None, env.ep, env.state, pos, quat)
+  a = run["oracle"](env.ep, env.state, pos, quat)
   gap = sweep_push.blade_traverse_gap(pos[2, :2], quat[2], true_dir, a.pose0_position,
                                       a.pose1_position)
   assert float(gap) > t13.TRAVERSE_MARGIN, a
