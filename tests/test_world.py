@@ -117,25 +117,31 @@ def test_fixed_and_empty_slots_hold_their_pose(world, fns):
   assert (np.asarray(n) < 400).all() and (np.asarray(fns["speed"](settled)) < 5e-3).all()
 
 
+def _assert_rows_from(world, out, sources):
+  """Row e of every batched leaf of `out` (MJX-Warp's Data internals included, its shared leaves
+  left out) equals row j of state src, for sources[e] = (src, j)."""
+  from vimajax import shared_contacts
+  shared = shared_contacts.shared_fields() if world.config.impl == "warp" else frozenset()
+  trees = [jax.tree_util.tree_leaves_with_path(t) for t in [out] + [src for src, _ in sources]]
+  checked = 0
+  for (path, x), *rest in zip(*trees):
+    if getattr(path[-1], "name", None) in shared:
+      continue
+    for e, ((_, leaf), (_, j)) in enumerate(zip(rest, sources)):
+      np.testing.assert_array_equal(x[e], leaf[j], err_msg=jax.tree_util.keystr(path))
+    checked += 1
+  assert checked > 20
+
+
 def test_select_batch_takes_each_worlds_rows_and_contacts(world, fns):
   """Per env: new's state (every batched leaf, MJX-Warp's Data internals included) where taken,
   else old's; each world then reports the contacts of its own source (MJX-Warp: one shared
   buffer, merged by world)."""
-  from vimajax import shared_contacts
   old = world.batch_reset(_stack(*HETERO))
   old = _run(world, old, old.data.ctrl, 2 * NSTEP)  # resting on the table: contacts
   new = world.batch_reset(_stack(HETERO[1], HETERO[0]))
   out = jax.jit(world.select_batch)(jnp.array([False, True]), new, old)
-  shared = shared_contacts.shared_fields() if world.config.impl == "warp" else frozenset()
-  leaves = lambda t: jax.tree_util.tree_leaves_with_path(t)
-  checked = 0
-  for (path, o), (_, n), (_, x) in zip(leaves(old), leaves(new), leaves(out)):
-    if getattr(path[-1], "name", None) in shared:
-      continue
-    np.testing.assert_array_equal(x[0], o[0], err_msg=jax.tree_util.keystr(path))
-    np.testing.assert_array_equal(x[1], n[1], err_msg=jax.tree_util.keystr(path))
-    checked += 1
-  assert checked > 20
+  _assert_rows_from(world, out, [(old, 0), (new, 1)])
   c_old, c_new, c_out = (np.asarray(fns["contacts"](s)) for s in (old, new, out))
   assert not np.array_equal(c_old[1], c_new[1])  # the sources differ where it matters
   np.testing.assert_array_equal(c_out[0], c_old[0])
@@ -146,7 +152,6 @@ def test_put_batch_sets_the_slots_rows_and_their_lanes_contacts(world, fns):
   """Rows of a batch from states computed as a batch of other size (a refill's lanes, reset by
   one vmapped call): each slot's leaves and contacts come from its lane; a dropped lane (slot >= B)
   changes nothing. MJX-Warp tags the lanes' contacts 0..R-1, which must be re-tagged."""
-  from vimajax import shared_contacts
   old = world.batch_reset(_stack(*HETERO))
   old = _run(world, old, old.data.ctrl, 2 * NSTEP)  # resting on the table: contacts
   slots = jnp.array([1, 2], jnp.int32)  # lane 0 -> env 1; lane 1 dropped (2 >= B)
@@ -156,16 +161,7 @@ def test_put_batch_sets_the_slots_rows_and_their_lanes_contacts(world, fns):
   reset = jax.jit(jax.vmap(lambda l, i: world.reset(l, world_id=i)))
   new = reset(lanes, slots)
   out = jax.jit(world.put_batch)(old, slots, new)
-  shared = shared_contacts.shared_fields() if world.config.impl == "warp" else frozenset()
-  checked = 0
-  for (path, o), (_, n), (_, x) in zip(*(jax.tree_util.tree_leaves_with_path(t)
-                                         for t in (old, new, out))):
-    if getattr(path[-1], "name", None) in shared:
-      continue
-    np.testing.assert_array_equal(x[0], o[0], err_msg=jax.tree_util.keystr(path))
-    np.testing.assert_array_equal(x[1], n[0], err_msg=jax.tree_util.keystr(path))
-    checked += 1
-  assert checked > 20
+  _assert_rows_from(world, out, [(old, 0), (new, 0)])  # env 1 from lane 0
   # each lane's own contacts: the same reset read with world ids 0..R-1 (its batch positions)
   c_lanes = np.asarray(fns["contacts"](reset(lanes, jnp.arange(2, dtype=jnp.int32))))
   c_old, c_out = np.asarray(fns["contacts"](old)), np.asarray(fns["contacts"](out))
