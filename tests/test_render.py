@@ -1,6 +1,7 @@
 """CPU renderer: camera mapping (spec 2.2), colours, seg ids, every type/texture, determinism."""
 import numpy as np
 import jax
+import mujoco
 import jax.numpy as jnp
 import pytest
 
@@ -132,6 +133,53 @@ def test_same_layout_identical_images(world, renderer):
       np.testing.assert_array_equal(a[k][cam], b[k][cam])
       np.testing.assert_array_equal(a[k][cam], c[k][cam])
   assert not np.array_equal(a["rgb"]["top"][0], a["rgb"]["top"][1])
+
+
+def test_another_renderer_closed_after_ours_rendered_leaves_ours_intact(world, renderer):
+  """mujoco's Renderer.close frees its GL objects in whatever context is current: ours, if ours
+  stayed current after rendering (vimajax.gl_guard)."""
+  lay = random_layout(3)
+  ref = renderer.render_one(lay)
+  other = mujoco.Renderer(world.m, 8, 8)  # a renderer that is not ours, closed after ours drew
+  renderer.render_one(random_layout(4))
+  other.close()
+  got = renderer.render_one(lay)
+  for k in ("rgb", "segm"):
+    for cam in R.CAMERAS:
+      np.testing.assert_array_equal(got[k][cam], ref[k][cam])
+
+
+def test_a_renderer_collected_mid_render_leaves_the_images_intact(world, renderer, monkeypatch):
+  """A garbage Renderer (in a reference cycle) collected between render()'s make_current and its
+  readPixels un-currented our context (mujoco's EGL free ends with eglReleaseThread) and freed
+  its objects in ours: the image was left unread, i.e. whatever np.empty returned (a CI flake:
+  mujoco's segmentation lookup 'index out of bounds'). Here such garbage is dropped right after
+  every make_current, with collections at every tracked allocation."""
+  import gc
+  lay = random_layout(3)
+  ref = renderer.render_one(lay)
+  gl = renderer._r._gl_context
+  make_current, dropped = gl.make_current, []
+
+  def make_current_then_drop_a_renderer_cycle():
+    make_current()
+    cycle = {"renderer": mujoco.Renderer(world.m, 8, 8)}
+    cycle["self"] = cycle
+    make_current()  # a new Renderer makes its own context current
+    del cycle
+    dropped.append(1)
+  monkeypatch.setattr(gl, "make_current", make_current_then_drop_a_renderer_cycle)
+  renderer.render_one(random_layout(4))  # what a stale buffer would hold: another layout's images
+  old = gc.get_threshold()
+  gc.set_threshold(1)  # the next tracked allocation collects
+  try:
+    got = renderer.render_one(lay)
+  finally:
+    gc.set_threshold(*old)
+  assert len(dropped) >= 8  # 2 layouts x 2 cameras x (rgb, segm)
+  for k in ("rgb", "segm"):
+    for cam in R.CAMERAS:
+      np.testing.assert_array_equal(got[k][cam], ref[k][cam])
 
 
 def test_bad_mode_and_warp_without_warp_impl(world, renderer):

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from vimajax import gl_guard
 from vimajax import layout as L
 from vimajax import scene
 from vimajax.world import World, WorldState
@@ -94,7 +95,7 @@ class CpuRenderer:
     self.world = world
     self.m = copy.deepcopy(world.m)
     self.d = mujoco.MjData(self.m)
-    self._r = mujoco.Renderer(self.m, height, width)
+    self._r = gl_guard.new_renderer(self.m, height, width)
     self._opt = mujoco.MjvOption()
     self._opt.geomgroup[:] = 0
     self._opt.geomgroup[scene.GROUP_STATIC] = 1
@@ -110,7 +111,7 @@ class CpuRenderer:
 
   def close(self):
     if self._r is not None:
-      self._r.close()
+      gl_guard.close(self._r)
       self._r = None
 
   def __enter__(self):
@@ -139,10 +140,11 @@ class CpuRenderer:
     out = {"rgb": {}, "segm": {}}
     for cam in CAMERAS:
       self._r.update_scene(self.d, self._cam[cam], self._opt)
-      self._r.disable_segmentation_rendering()
-      rgb = self._r.render().copy()
-      self._r.enable_segmentation_rendering()
-      raw = self._r.render()
+      with gl_guard.rendering(self._r):
+        self._r.disable_segmentation_rendering()
+        rgb = self._r.render().copy()
+        self._r.enable_segmentation_rendering()
+        raw = self._r.render()
       ids = np.where(raw[..., 1] == _OBJ_GEOM, raw[..., 0], -1)
       seg = self._seg_lut[ids]
       if mode == "object":
