@@ -32,19 +32,13 @@ from vimajax.motion import PrimitiveConfig
 from vimajax.numerics import full_precision
 from vimajax.primitives import (KINDS, PrimitiveInfo, _finish, _live, _start, _tick,
                                 batch_contacts, with_model)
+from vimajax.shared_contacts import per_env_leaf
 
 
 def default_lanes(num_envs: int, refill_every: int) -> int:
   """Refill lanes: ~3x the slots that end per refill period at ~150 steps per primitive (the
   first wave, when all slots started together, ends bunched), at least 4, at most N."""
   return min(num_envs, max(4, math.ceil(3 * refill_every * num_envs / 150)))
-
-
-def _env_axis(world):
-  """Predicate on a WorldState leaf's tree path: does it carry the env axis? MJX-Warp keeps its
-  contact buffer and counters unbatched (one for all worlds): those leaves are shared."""
-  from vimajax.shared_contacts import per_env_leaf
-  return per_env_leaf(world.config.impl)
 
 
 def _take(tree, idx, per_env):
@@ -93,7 +87,7 @@ def stream_run(world, layouts, actions: dict, kind: str = "pick_place",
   _check(world, layouts, actions, kind, n, refill_every, lanes)
   t = layouts.obj_type.shape[0]
   cfg = with_model(cfg, world.m, world.ix.arm_dof)
-  per_env, always = _env_axis(world), (lambda p: True)
+  per_env, always = per_env_leaf(world.config.impl), (lambda p: True)
   trial = lambda tree, i: jax.tree.map(lambda x: x[i], tree)
   start = jax.vmap(lambda s, a: _start(world, cfg, kind, s, a))
   reset = jax.vmap(lambda lay, i: world.reset(lay, world_id=i))
