@@ -1,8 +1,10 @@
 """CPU renderer: camera mapping (spec 2.2), colours, seg ids, every type/texture, determinism."""
+import gc
+
 import numpy as np
 import jax
-import mujoco
 import jax.numpy as jnp
+import mujoco
 import pytest
 
 from vimajax import layout as L
@@ -155,7 +157,6 @@ def test_a_renderer_collected_mid_render_leaves_the_images_intact(world, rendere
   its objects in ours: the image was left unread, i.e. whatever np.empty returned (a CI flake:
   mujoco's segmentation lookup 'index out of bounds'). Here such garbage is dropped right after
   every make_current, with collections at every tracked allocation."""
-  import gc
   lay = random_layout(3)
   ref = renderer.render_one(lay)
   gl = renderer._r._gl_context

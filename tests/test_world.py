@@ -121,11 +121,11 @@ def _assert_rows_from(world, out, sources):
   """Row e of every batched leaf of `out` (MJX-Warp's Data internals included, its shared leaves
   left out) equals row j of state src, for sources[e] = (src, j)."""
   from vimajax import shared_contacts
-  shared = shared_contacts.shared_fields() if world.config.impl == "warp" else frozenset()
+  per_env = shared_contacts.per_env_leaf(world.config.impl)
   trees = [jax.tree_util.tree_leaves_with_path(t) for t in [out] + [src for src, _ in sources]]
   checked = 0
   for (path, x), *rest in zip(*trees):
-    if getattr(path[-1], "name", None) in shared:
+    if not per_env(path):
       continue
     for e, ((_, leaf), (_, j)) in enumerate(zip(rest, sources)):
       np.testing.assert_array_equal(x[e], leaf[j], err_msg=jax.tree_util.keystr(path))
